@@ -1,0 +1,68 @@
+# Airframe profile template. Copy it to airframes/<your-airframe>.yaml, replace every value,
+# then run `companion check airframes/<your-airframe>.yaml`. Every key is required unless it
+# says "optional"; an unknown key is an error (a typo must not silently fall back to a default).
+name: my-airframe                # short identifier, used in logs and model cards
+description: what it is          # optional, free text
+autopilot: px4                   # px4 | ardupilot | auto (auto: read it from the HEARTBEAT)
+mass_kg: 1.5                     # measured take-off mass with the payload, on a scale
+
+# The identified inner loops. Each loop follows the model of paper section 2:
+#   M x'' = f − (M / T_1) x' + F_ext,   T_p f' + f = K_p u(t − tau),   u = K_c e + K_d e'
+# with K_p = K_eq · M (paper §3.2: K_eq = K_p / m): K_eq is the acceleration (m/s², or rad/s²)
+# per unit of controller output.
+#   K_c, K_d     your autopilot's PD gains for this loop, in the same units as u
+#                (e.g. the gains DNN-MRFT tuned, or your autopilot's P and D parameters scaled)
+#   K_eq, T_p, T_1, tau
+#                identified with DNN-MRFT (paper §2.4) or another relay / step identification:
+#                T_p propulsion time constant (s), T_1 drag time constant (s), tau total loop
+#                delay (s): propulsion, sensors, filters and code together
+#   assumed      true when the numbers were chosen rather than identified: say so honestly;
+#                the TID transform of that loop is then only as good as the guess
+# The altitude loop's inertia is mass_kg; tilt and yaw carry their own moment of inertia
+# (inertia_kg_m2), from CAD or a bifilar pendulum test.
+# Loading checks that each loop, with its controller, is a stable closed loop.
+loops:
+  altitude: {K_c: 30.0, K_d: 8.0, K_eq: 0.4, T_p: 0.05, T_1: 0.25, tau: 0.03, assumed: false}
+  tilt: {K_c: 5.0, K_d: 0.8, K_eq: 30.0, T_p: 0.05, T_1: 0.2, tau: 0.015,
+         inertia_kg_m2: 0.02, assumed: true}
+  yaw: {K_c: 2.0, K_d: 0.3, K_eq: 10.0, T_p: 0.05, T_1: 0.1, tau: 0.015,
+        inertia_kg_m2: 0.04, assumed: true}
+
+# Message rates to ask the autopilot for (Hz) with MAV_CMD_SET_MESSAGE_INTERVAL. The three
+# first are needed (> 0); 0 turns the last two off. The TID runs at its own rate (1 kHz by
+# default): slower streams are interpolated onto it.
+streams:
+  attitude_hz: 100
+  local_position_ned_hz: 50
+  highres_imu_hz: 250
+  servo_output_raw_hz: 50          # motor outputs: the SYT yaw-loop feature
+  position_target_local_ned_hz: 10 # z_ref where the autopilot streams it
+
+# How the vehicle holds position once a hand is detected, and for how long before control goes
+# back to the previous mode. px4: auto (HEARTBEAT decides) | loiter (AUTO.LOITER) | reposition
+# (MAV_CMD_DO_REPOSITION) | offboard (setpoint stream). ardupilot: auto | loiter | brake | guided
+# (one SET_POSITION_TARGET_LOCAL_NED at the start of the interaction).
+hold: {method: loiter, time_s: 3.0}
+
+# How the payload is released. One of:
+#   {method: gripper, gripper_instance: 1}                         MAV_CMD_DO_GRIPPER
+#   {method: servo, servo: 9, pwm_closed: 1100, pwm_open: 1900}    MAV_CMD_DO_SET_SERVO
+#   {method: dynamixel, port: /dev/ttyUSB0, baud: 1000000, dynamixel_id: 1,
+#    position_closed: 512, position_open: 200}                     a servo on the companion
+release: {method: gripper, gripper_instance: 1}
+
+# The release gate: nothing is released outside these limits.
+safety:
+  min_height_m: 1.0       # above the take-off point
+  max_speed_m_s: 0.3      # horizontal and vertical speed while waiting for a hand
+  max_tilt_deg: 15        # tilt of the body z axis
+  hover_settle_s: 2.0     # time inside the limits before the drone counts as hovering
+  allowed_modes: [POSCTL, OFFBOARD, AUTO.LOITER, AUTO.MISSION]   # autopilot's own mode names
+
+# Motor outputs in SERVO_OUTPUT_RAW channel order: ccw (counter-clockwise seen from above) or
+# cw. Used for the yaw-loop feature: Σ spin_i · (pwm_i − pwm_min) / (pwm_max − pwm_min), with
+# ccw = +1. As many cw as ccw.
+motors:
+  spin: [ccw, cw, ccw, cw]
+  pwm_min: 1000
+  pwm_max: 2000

@@ -1,0 +1,398 @@
+"""Airframe profiles: YAML files in ``airframes/`` loaded into validated, frozen dataclasses.
+
+A profile says what the service needs to know about one airframe: which autopilot flies it,
+its mass, the identified parameters of its altitude, tilt and yaw loops (paper Table 4, the
+model of :mod:`companion.loopmodel`), the telemetry rates to ask for, how to hold and how to
+release, the safety limits of the release gate, and the motors' spin directions (for the
+yaw-loop feature). ``airframes/TEMPLATE.yaml`` documents every key.
+
+Loading checks everything: an unknown key, a wrong type, a missing field, a non-physical value
+or a loop whose identified closed loop is unstable is a :class:`ProfileError` naming the file,
+the key and what was expected. Nothing is silently defaulted except the keys the template marks
+as optional.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, cast
+
+import yaml
+
+from companion.errors import ProfileError
+from companion.loopmodel import closed_loop_poles
+
+AutopilotKind = Literal["px4", "ardupilot", "auto"]
+HoldMethod = Literal["auto", "loiter", "brake", "guided", "reposition", "offboard"]
+ReleaseMethod = Literal["gripper", "servo", "dynamixel"]
+
+_HOLD_BY_AUTOPILOT: dict[str, set[str]] = {
+    "px4": {"auto", "loiter", "reposition", "offboard"},
+    "ardupilot": {"auto", "loiter", "brake", "guided"},
+    "auto": {"auto", "loiter"},
+}
+
+
+@dataclass(frozen=True, slots=True)
+class Loop:
+    """One identified loop (paper eqs. 8–10 and Table 4), see :mod:`companion.loopmodel`.
+
+    ``inertia`` is the mass (kg) for the altitude loop and the moment of inertia (kg·m²) for
+    the tilt and yaw loops. ``assumed`` is true where the numbers were chosen, not identified.
+    """
+
+    K_c: float
+    K_d: float
+    K_eq: float
+    T_p: float
+    T_1: float
+    tau: float
+    inertia: float
+    assumed: bool
+
+    @property
+    def K_p(self) -> float:
+        """Propulsion gain, force (or torque) per unit of controller output: K_eq · M."""
+        return self.K_eq * self.inertia
+
+
+@dataclass(frozen=True, slots=True)
+class Loops:
+    altitude: Loop
+    tilt: Loop
+    yaw: Loop
+
+
+@dataclass(frozen=True, slots=True)
+class Streams:
+    """Message rates to request from the autopilot, in Hz (0 disables a stream)."""
+
+    attitude_hz: float
+    local_position_ned_hz: float
+    highres_imu_hz: float
+    servo_output_raw_hz: float
+    position_target_local_ned_hz: float
+
+
+@dataclass(frozen=True, slots=True)
+class Hold:
+    method: HoldMethod
+    time_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class Release:
+    """How the payload is let go: the autopilot's gripper, a servo output, or a Dynamixel."""
+
+    method: ReleaseMethod
+    gripper_instance: int = 1
+    servo: int = 0
+    pwm_closed: int = 0
+    pwm_open: int = 0
+    port: str = ""
+    baud: int = 0
+    dynamixel_id: int = 0
+    position_closed: int = 0
+    position_open: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class Safety:
+    min_height_m: float
+    max_speed_m_s: float
+    max_tilt_deg: float
+    hover_settle_s: float
+    allowed_modes: tuple[str, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Motors:
+    """Spin of each motor output, in SERVO_OUTPUT_RAW channel order.
+
+    ``spin[i]`` is +1 for a propeller turning counter-clockwise seen from above (its reaction
+    torque yaws the body clockwise, positive yaw in NED) and −1 for clockwise.
+    """
+
+    spin: tuple[int, ...]
+    pwm_min: int
+    pwm_max: int
+
+
+@dataclass(frozen=True, slots=True)
+class Profile:
+    name: str
+    path: str
+    description: str
+    autopilot: AutopilotKind
+    mass_kg: float
+    loops: Loops
+    streams: Streams
+    hold: Hold
+    release: Release
+    safety: Safety
+    motors: Motors
+
+
+# --------------------------------------------------------------------------------------------
+# Loading
+
+
+def load_profile(path: str | Path) -> Profile:
+    """Read and validate one airframe profile; raise :class:`ProfileError` on any fault."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ProfileError(p, "(file)", f"cannot read: {exc.strerror or exc}") from None
+    return parse_profile(text, p)
+
+
+def parse_profile(text: str, path: str | Path = "<string>") -> Profile:
+    """Validate profile YAML text; ``path`` only names the source in errors."""
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}" if mark is not None else "(file)"
+        raise ProfileError(path, where, f"not valid YAML: {getattr(exc, 'problem', exc)}") from None
+    r = _Reader(path)
+    top = r.mapping(raw, "")
+    r.keys(
+        top,
+        "",
+        required={"name", "autopilot", "mass_kg", "loops", "streams", "hold", "release",
+                  "safety", "motors"},
+        optional={"description"},
+    )
+    mass = r.positive(top, "mass_kg")
+    autopilot = r.choice(top, "autopilot", ("px4", "ardupilot", "auto"))
+    loops_raw = r.mapping(top["loops"], "loops")
+    r.keys(loops_raw, "loops", required={"altitude", "tilt", "yaw"})
+    loops = Loops(
+        altitude=_loop(r, loops_raw["altitude"], "loops.altitude", mass=mass),
+        tilt=_loop(r, loops_raw["tilt"], "loops.tilt", mass=None),
+        yaw=_loop(r, loops_raw["yaw"], "loops.yaw", mass=None),
+    )
+    return Profile(
+        name=r.string(top, "name"),
+        path=str(path),
+        description=r.string(top, "description") if "description" in top else "",
+        autopilot=cast(AutopilotKind, autopilot),
+        mass_kg=mass,
+        loops=loops,
+        streams=_streams(r, top["streams"]),
+        hold=_hold(r, top["hold"], autopilot),
+        release=_release(r, top["release"]),
+        safety=_safety(r, top["safety"]),
+        motors=_motors(r, top["motors"]),
+    )
+
+
+def _loop(r: _Reader, raw: object, key: str, *, mass: float | None) -> Loop:
+    m = r.mapping(raw, key)
+    names = {"K_c", "K_d", "K_eq", "T_p", "T_1", "tau", "assumed"}
+    if mass is None:
+        names.add("inertia_kg_m2")
+    r.keys(m, key, required=names)
+    loop = Loop(
+        K_c=r.positive(m, "K_c", key),
+        K_d=r.non_negative(m, "K_d", key),
+        K_eq=r.positive(m, "K_eq", key),
+        T_p=r.positive(m, "T_p", key),
+        T_1=r.positive(m, "T_1", key),
+        tau=r.non_negative(m, "tau", key),
+        inertia=mass if mass is not None else r.positive(m, "inertia_kg_m2", key),
+        assumed=r.boolean(m, "assumed", key),
+    )
+    poles = closed_loop_poles(loop.K_c, loop.K_d, loop.K_eq, loop.T_p, T_1=loop.T_1, tau=loop.tau)
+    worst = max(p.real for p in poles)
+    if worst >= 0.0:
+        raise ProfileError(
+            r.path, key,
+            f"the identified loop with this PD controller is unstable (closed-loop pole with real"
+            f" part {worst:+.3g} 1/s); expected parameters that fly: check K_c, K_d, K_eq, T_p,"
+            f" T_1, tau",
+        )
+    return loop
+
+
+def _streams(r: _Reader, raw: object) -> Streams:
+    m = r.mapping(raw, "streams")
+    fields = ("attitude_hz", "local_position_ned_hz", "highres_imu_hz", "servo_output_raw_hz",
+              "position_target_local_ned_hz")
+    r.keys(m, "streams", required=set(fields))
+    s = Streams(*(r.non_negative(m, f, "streams") for f in fields))
+    for f in ("attitude_hz", "local_position_ned_hz", "highres_imu_hz"):
+        if getattr(s, f) <= 0.0:
+            raise ProfileError(r.path, f"streams.{f}", "expected a rate > 0 Hz: the detector needs it")
+        if getattr(s, f) > 2000.0:
+            raise ProfileError(r.path, f"streams.{f}", "expected at most 2000 Hz")
+    return s
+
+
+def _hold(r: _Reader, raw: object, autopilot: str) -> Hold:
+    m = r.mapping(raw, "hold")
+    r.keys(m, "hold", required={"method", "time_s"})
+    method = r.choice(m, "method", ("auto", "loiter", "brake", "guided", "reposition", "offboard"),
+                      "hold")
+    if method not in _HOLD_BY_AUTOPILOT[autopilot]:
+        raise ProfileError(
+            r.path, "hold.method",
+            f"{method!r} is not a hold method for autopilot {autopilot!r}; expected one of "
+            f"{sorted(_HOLD_BY_AUTOPILOT[autopilot])}",
+        )
+    return Hold(method=cast(HoldMethod, method), time_s=r.positive(m, "time_s", "hold"))
+
+
+def _release(r: _Reader, raw: object) -> Release:
+    m = r.mapping(raw, "release")
+    if "method" not in m:
+        raise ProfileError(r.path, "release.method", "missing; expected gripper, servo or dynamixel")
+    method = r.choice(m, "method", ("gripper", "servo", "dynamixel"), "release")
+    if method == "gripper":
+        r.keys(m, "release", required={"method", "gripper_instance"})
+        return Release(method="gripper", gripper_instance=r.integer(m, "gripper_instance",
+                                                                    "release", lo=1, hi=255))
+    if method == "servo":
+        r.keys(m, "release", required={"method", "servo", "pwm_closed", "pwm_open"})
+        rel = Release(
+            method="servo",
+            servo=r.integer(m, "servo", "release", lo=1, hi=16),
+            pwm_closed=r.integer(m, "pwm_closed", "release", lo=500, hi=2500),
+            pwm_open=r.integer(m, "pwm_open", "release", lo=500, hi=2500),
+        )
+        if rel.pwm_open == rel.pwm_closed:
+            raise ProfileError(r.path, "release.pwm_open", "expected a PWM different from pwm_closed")
+        return rel
+    r.keys(m, "release", required={"method", "port", "baud", "dynamixel_id", "position_closed",
+                                   "position_open"})
+    return Release(
+        method="dynamixel",
+        port=r.string(m, "port", "release"),
+        baud=r.integer(m, "baud", "release", lo=9600, hi=4_500_000),
+        dynamixel_id=r.integer(m, "dynamixel_id", "release", lo=0, hi=252),
+        position_closed=r.integer(m, "position_closed", "release", lo=0, hi=4095),
+        position_open=r.integer(m, "position_open", "release", lo=0, hi=4095),
+    )
+
+
+def _safety(r: _Reader, raw: object) -> Safety:
+    m = r.mapping(raw, "safety")
+    r.keys(m, "safety", required={"min_height_m", "max_speed_m_s", "max_tilt_deg",
+                                  "hover_settle_s", "allowed_modes"})
+    modes = m["allowed_modes"]
+    if not isinstance(modes, list) or not modes or not all(isinstance(x, str) for x in modes):
+        raise ProfileError(r.path, "safety.allowed_modes",
+                           "expected a non-empty list of flight mode names")
+    tilt = r.positive(m, "max_tilt_deg", "safety")
+    if tilt >= 90.0:
+        raise ProfileError(r.path, "safety.max_tilt_deg", "expected less than 90 degrees")
+    return Safety(
+        min_height_m=r.positive(m, "min_height_m", "safety"),
+        max_speed_m_s=r.positive(m, "max_speed_m_s", "safety"),
+        max_tilt_deg=tilt,
+        hover_settle_s=r.non_negative(m, "hover_settle_s", "safety"),
+        allowed_modes=tuple(x.upper() for x in modes),
+    )
+
+
+def _motors(r: _Reader, raw: object) -> Motors:
+    m = r.mapping(raw, "motors")
+    r.keys(m, "motors", required={"spin", "pwm_min", "pwm_max"})
+    spin = m["spin"]
+    if (
+        not isinstance(spin, list)
+        or not 3 <= len(spin) <= 16
+        or not all(s in ("cw", "ccw") for s in spin)
+    ):
+        raise ProfileError(r.path, "motors.spin",
+                           "expected a list of 3 to 16 entries, each 'cw' or 'ccw', one per motor "
+                           "output in SERVO_OUTPUT_RAW order")
+    signs = tuple(1 if s == "ccw" else -1 for s in spin)
+    if sum(signs) != 0:
+        raise ProfileError(r.path, "motors.spin",
+                           "expected as many 'cw' as 'ccw' motors (a multirotor's yaw balance)")
+    lo = r.integer(m, "pwm_min", "motors", lo=500, hi=2500)
+    hi = r.integer(m, "pwm_max", "motors", lo=500, hi=2500)
+    if hi <= lo:
+        raise ProfileError(r.path, "motors.pwm_max", "expected more than pwm_min")
+    return Motors(spin=signs, pwm_min=lo, pwm_max=hi)
+
+
+class _Reader:
+    """Typed access to the parsed YAML that names the file and key in every error."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = path
+
+    def _key(self, section: str, key: str) -> str:
+        return f"{section}.{key}" if section else key
+
+    def mapping(self, raw: object, key: str) -> Mapping[str, Any]:
+        if not isinstance(raw, dict):
+            raise ProfileError(self.path, key or "(top level)",
+                               f"expected a mapping of keys, got {type(raw).__name__}")
+        return cast(Mapping[str, Any], raw)
+
+    def keys(self, m: Mapping[str, Any], section: str, *, required: set[str],
+             optional: set[str] = frozenset()) -> None:  # type: ignore[assignment]
+        for k in m:
+            if k not in required and k not in optional:
+                raise ProfileError(self.path, self._key(section, str(k)),
+                                   f"unknown key; expected one of {sorted(required | optional)}")
+        for k in sorted(required):
+            if k not in m:
+                raise ProfileError(self.path, self._key(section, k), "missing")
+
+    def number(self, m: Mapping[str, Any], key: str, section: str = "") -> float:
+        v = m[key]
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise ProfileError(self.path, self._key(section, key),
+                               f"expected a number, got {v!r}")
+        if not math.isfinite(v):
+            raise ProfileError(self.path, self._key(section, key), f"expected a finite number, got {v}")
+        return float(v)
+
+    def positive(self, m: Mapping[str, Any], key: str, section: str = "") -> float:
+        v = self.number(m, key, section)
+        if v <= 0.0:
+            raise ProfileError(self.path, self._key(section, key), f"expected a value > 0, got {v:g}")
+        return v
+
+    def non_negative(self, m: Mapping[str, Any], key: str, section: str = "") -> float:
+        v = self.number(m, key, section)
+        if v < 0.0:
+            raise ProfileError(self.path, self._key(section, key), f"expected a value >= 0, got {v:g}")
+        return v
+
+    def integer(self, m: Mapping[str, Any], key: str, section: str, *, lo: int, hi: int) -> int:
+        v = m[key]
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ProfileError(self.path, self._key(section, key), f"expected an integer, got {v!r}")
+        if not lo <= v <= hi:
+            raise ProfileError(self.path, self._key(section, key),
+                               f"expected an integer in [{lo}, {hi}], got {v}")
+        return v
+
+    def boolean(self, m: Mapping[str, Any], key: str, section: str = "") -> bool:
+        v = m[key]
+        if not isinstance(v, bool):
+            raise ProfileError(self.path, self._key(section, key), f"expected true or false, got {v!r}")
+        return v
+
+    def string(self, m: Mapping[str, Any], key: str, section: str = "") -> str:
+        v = m[key]
+        if not isinstance(v, str) or not v.strip():
+            raise ProfileError(self.path, self._key(section, key), f"expected a non-empty string, got {v!r}")
+        return v
+
+    def choice(self, m: Mapping[str, Any], key: str, options: tuple[str, ...],
+               section: str = "") -> str:
+        v = m[key]
+        if v not in options:
+            raise ProfileError(self.path, self._key(section, key),
+                               f"expected one of {list(options)}, got {v!r}")
+        return cast(str, v)
