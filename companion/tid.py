@@ -1,0 +1,344 @@
+"""The training and inference domain (TID): each airframe's features mapped into the base's.
+
+Paper §3.2. For the same human force F_h on two airframes, each loop of
+:mod:`companion.loopmodel` gives F_h = −E · Z(s) / (T_p s + 1), so the error the *base* (b)
+would show for the error measured on the *airframe* (a) is
+
+    E_b(s) / E_a(s) = H(s) = [Z_a(s) (T_pb s + 1)] / [Z_b(s) (T_pa s + 1)]
+
+with Z(s) = M [(s² + s/T_1)(T_p s + 1) + K_eq (K_c + K_d s) e^{−τ s}] and K_p = K_eq · M
+(paper: K_eq = K_p / m, so the mass, or inertia, comes from the profile and K_p = K_eq · M).
+
+Variants (all biproper rational functions N(s)/D(s)):
+
+``eq14``  no drag, no delay: the paper's fourth-order transform, eq. (14), exact for that model.
+``eq15``  eq. (14) truncated to its s⁰, s¹, s² terms: the paper's second-order transform (15).
+``eq17``  truncated to s⁰, s¹: the paper's first-order transform (17), its choice for tilt.
+``full``  beyond the paper: drag T_1 and delay τ kept, e^{−τs} as a Padé approximant.
+
+Since H is linear and time invariant, the same H maps the velocity and the acceleration of the
+error, so one H per loop serves a position-like feature (e_z, tilt), its rate and its
+acceleration (|a|, paper: "the same transformation as of a_z is assumed").
+
+How the numerator is realised (paper: "easy to realise due to the presence of ż and z̈
+estimates"). Writing N(s) = Σ n_k s^k, a feature with measured derivatives is transformed as
+
+    H x = [n_0 x + n_1 ẋ_meas + (n_2 + n_3 s + … ) ẍ_meas] / D(s)
+
+using the autopilot's velocity (LOCAL_POSITION_NED) and the IMU's inertial acceleration instead
+of differentiating a 50–120 Hz position: every term is then proper and the only filtering is
+the denominator's, which smooths the noisy acceleration. A feature without measured
+derivatives (tilt, |a|) is filtered directly by N/D. These are the "velocity and acceleration
+variants" of the paper: the same H, fed from velocity or acceleration measurements.
+
+Each continuous H is discretised once, by the bilinear transform at the TID rate, into a
+direct-form-II-transposed filter with one state shared by its inputs. The streaming form
+(:meth:`FeatureFilter.step`) and the array form (:meth:`FeatureFilter.run`) give the same
+output. The base transformed into itself has N = D: the filter is then exactly the identity.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Literal, cast, get_args
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import signal
+
+from companion.errors import ProfileError
+from companion.loopmodel import Poly, impedance
+from companion.profile import Loop, Profile
+
+Variant = Literal["eq14", "eq15", "eq17", "full"]
+VARIANTS: tuple[Variant, ...] = get_args(Variant)
+LoopName = Literal["altitude", "tilt", "yaw"]
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class TransferFunction:
+    """A continuous rational transfer function N(s)/D(s), coefficients highest power first."""
+
+    num: Poly
+    den: Poly
+
+    def __call__(self, s: complex | NDArray[np.complex128]) -> NDArray[np.complex128]:
+        return np.asarray(np.polyval(self.num, s) / np.polyval(self.den, s), dtype=np.complex128)
+
+    @property
+    def dc_gain(self) -> float:
+        return float(self.num[-1] / self.den[-1])
+
+    @property
+    def hf_gain(self) -> float:
+        """Limit of H(s) as s → ∞ (0 when strictly proper)."""
+        if len(self.num) < len(self.den):
+            return 0.0
+        return float(self.num[0] / self.den[0])
+
+    def poles(self) -> NDArray[np.complex128]:
+        return np.asarray(np.roots(self.den), dtype=np.complex128)
+
+    def zeros(self) -> NDArray[np.complex128]:
+        return np.asarray(np.roots(self.num), dtype=np.complex128)
+
+    def describe(self, var: str = "s") -> str:
+        return f"({_poly_str(self.num, var)}) / ({_poly_str(self.den, var)})"
+
+
+def loop_ratio(air: Loop, base: Loop, variant: Variant, *, pade_order: int = 2) -> TransferFunction:
+    """H(s) = E_base / E_air for one loop: see the module docstring."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown TID variant {variant!r}; expected one of {VARIANTS}")
+    full = variant == "full"
+
+    def imp(loop: Loop) -> tuple[Poly, Poly]:
+        return impedance(
+            loop.K_c, loop.K_d, loop.K_eq, loop.T_p, loop.inertia,
+            T_1=loop.T_1 if full else None, tau=loop.tau if full else 0.0, pade_order=pade_order,
+        )
+
+    z_a, d_a = imp(air)
+    z_b, d_b = imp(base)
+    num = np.polymul(z_a, d_b)
+    den = np.polymul(d_a, z_b)
+    keep = {"eq14": None, "full": None, "eq15": 3, "eq17": 2}[variant]
+    if keep is not None:  # truncate to the lowest powers of s
+        num, den = num[-keep:], den[-keep:]
+    scale = den[0]
+    return TransferFunction(num=num / scale, den=den / scale)
+
+
+def controller_ratio(air: Loop, base: Loop) -> TransferFunction:
+    """(K_cb + K_db s)/(K_ca + K_da s): the controller outputs for the same error."""
+    return TransferFunction(num=np.array([base.K_d, base.K_c]) / air.K_d,
+                            den=np.array([air.K_d, air.K_c]) / air.K_d) if air.K_d > 0 else \
+        TransferFunction(num=np.array([base.K_d, base.K_c]) / air.K_c, den=np.array([1.0]))
+
+
+# --------------------------------------------------------------------------------------------
+# Features and how each is realised
+
+
+@dataclass(frozen=True)
+class FeatureSpec:
+    """Which loop transforms a feature, and the measured derivatives that realise it.
+
+    ``inputs`` names the feature followed by its measured derivatives (order 0, 1, 2).
+    ``offset`` is the value at rest (specific force z ≈ −g): the deviation is transformed.
+    """
+
+    loop: LoopName
+    inputs: tuple[str, ...]
+    offset: float = 0.0
+    controller: bool = False  # a controller output: also apply the controller ratio
+
+
+FEATURES: dict[str, FeatureSpec] = {
+    # SDP / CDDP (paper Table 3)
+    "e_z": FeatureSpec("altitude", ("e_z", "e_z_rate", "e_z_acc")),
+    "acc_norm": FeatureSpec("altitude", ("acc_norm",)),
+    "tilt": FeatureSpec("tilt", ("tilt",)),
+    # SYT (paper §3.1)
+    "roll": FeatureSpec("tilt", ("roll", "roll_rate")),
+    "pitch": FeatureSpec("tilt", ("pitch", "pitch_rate")),
+    "yaw": FeatureSpec("yaw", ("yaw", "yaw_rate")),
+    "xacc": FeatureSpec("tilt", ("xacc",)),
+    "yacc": FeatureSpec("tilt", ("yacc",)),
+    "zacc": FeatureSpec("altitude", ("zacc",), offset=-9.80665),
+    "yaw_out": FeatureSpec("yaw", ("yaw_out",), controller=True),
+}
+
+# Chosen per feature by the measurement in docs/tid.md (`python bench/tid_variants.py`).
+DEFAULT_VARIANTS: dict[str, Variant] = {
+    "e_z": "eq15",
+    "acc_norm": "eq15",
+    "tilt": "eq17",
+    "roll": "eq17",
+    "pitch": "eq17",
+    "yaw": "eq15",
+    "xacc": "eq17",
+    "yacc": "eq17",
+    "zacc": "eq15",
+    "yaw_out": "eq15",
+}
+
+
+class FeatureFilter:
+    """y = Σ_j H_j(z) x_j: one feature's discretised TID transform, streaming or array.
+
+    Each input's H_j = N_j / D is a cascade of second-order sections (direct form II
+    transposed biquads): well conditioned at a 1 kHz TID rate, where the coefficients of one
+    fourth- or eighth-order polynomial in z would not be.
+    """
+
+    def __init__(self, sos: Sequence[Array], *, identity: bool = False) -> None:
+        self.sos = [np.asarray(s, dtype=np.float64).reshape(-1, 6) for s in sos]
+        self.identity = identity
+        self._coef = [[tuple(float(c) for c in sec) for sec in s] for s in self.sos]
+        self.state: list[list[list[float]]] = []
+        self.reset()
+
+    @property
+    def n_inputs(self) -> int:
+        return len(self.sos)
+
+    def reset(self, x0: Sequence[float] | None = None) -> None:
+        """Zero state, or the steady state for inputs held constant at ``x0``."""
+        self.state = []
+        for j, s in enumerate(self.sos):
+            x = 0.0 if x0 is None else float(x0[j])
+            zi = signal.sosfilt_zi(s) * x if x != 0.0 else np.zeros((s.shape[0], 2))
+            self.state.append([[float(a), float(b)] for a, b in zi])
+
+    def step(self, x: Sequence[float]) -> float:
+        """One sample in (the feature and its measured derivatives), one sample out."""
+        y = 0.0
+        for coef, st, v in zip(self._coef, self.state, x, strict=True):
+            for (b0, b1, b2, _a0, a1, a2), z in zip(coef, st, strict=True):
+                out = b0 * v + z[0]
+                z[0] = b1 * v - a1 * out + z[1]
+                z[1] = b2 * v - a2 * out
+                v = out
+            y += v
+        return y
+
+    def run(self, x: Array) -> Array:
+        """Array form: ``x`` has shape (n_samples, n_inputs); the state carries over."""
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.n_inputs:
+            raise ValueError(f"expected shape (n, {self.n_inputs}), got {x.shape}")
+        y = np.zeros(x.shape[0])
+        for j, s in enumerate(self.sos):
+            yj, zf = signal.sosfilt(s, x[:, j], zi=np.asarray(self.state[j]))
+            y += yj
+            self.state[j] = [[float(a), float(b)] for a, b in zf]
+        return y
+
+
+def realise(h: TransferFunction, n_inputs: int, rate_hz: float) -> FeatureFilter:
+    """Discretise H for a feature given with ``n_inputs − 1`` measured derivatives.
+
+    Input j < last carries the numerator term n_j s^j as n_j · (j-th derivative); the last
+    input carries the rest of the numerator, n_j s^(j−last) for j ≥ last (module docstring).
+    Bilinear transform of each part, pole for pole and zero for zero.
+    """
+    num = h.num[::-1]  # ascending powers of s
+    order = len(h.den) - 1
+    if len(num) - 1 > order:
+        raise ValueError("improper transfer function")
+    last = n_inputs - 1
+    poles = h.poles()
+    sos: list[Array] = []
+    for j in range(n_inputs):
+        part = (num[j : j + 1] if j < last else num[last:])[::-1]  # highest power first
+        part = np.trim_zeros(part, "f")
+        if part.size == 0:
+            sos.append(np.array([[0.0, 0.0, 0.0, 1.0, 0.0, 0.0]]))
+            continue
+        zeros = np.roots(part) if part.size > 1 else np.array([])
+        gain = float(part[0] / h.den[0])
+        zd, pd, kd = signal.bilinear_zpk(zeros, poles, gain, fs=rate_hz)
+        sos.append(signal.zpk2sos(zd, pd, kd) if order else np.array([[kd, 0, 0, 1.0, 0, 0]]))
+    identity = len(h.num) == len(h.den) and bool(np.allclose(h.num, h.den, rtol=1e-12, atol=0.0))
+    return FeatureFilter(sos, identity=identity)
+
+
+# --------------------------------------------------------------------------------------------
+# A whole airframe → base transform
+
+
+@dataclass
+class TidTransform:
+    """Maps one airframe's physical features into the base's domain, feature by feature."""
+
+    airframe: Profile
+    base: Profile
+    rate_hz: float = 1000.0
+    variants: Mapping[str, Variant] = field(default_factory=dict)
+    pade_order: int = 2
+
+    def __post_init__(self) -> None:
+        chosen = dict(DEFAULT_VARIANTS)
+        for k, v in self.variants.items():
+            if k not in FEATURES:
+                raise ValueError(f"unknown feature {k!r}; expected one of {sorted(FEATURES)}")
+            if v not in VARIANTS:
+                raise ValueError(f"unknown TID variant {v!r} for {k}; expected one of {VARIANTS}")
+            chosen[k] = v
+        self.variants = chosen
+        self.ratios: dict[str, TransferFunction] = {}
+        self.filters: dict[str, FeatureFilter] = {}
+        for name, spec in FEATURES.items():
+            h = self.ratio(name)
+            self.ratios[name] = h
+            self.filters[name] = realise(h, len(spec.inputs), self.rate_hz)
+
+    def ratio(self, feature: str) -> TransferFunction:
+        """The continuous transfer function applied to ``feature``, stability checked."""
+        spec = FEATURES[feature]
+        variant = cast(Variant, self.variants[feature])
+        air: Loop = getattr(self.airframe.loops, spec.loop)
+        base: Loop = getattr(self.base.loops, spec.loop)
+        h = loop_ratio(air, base, variant, pade_order=self.pade_order)
+        if spec.controller:
+            c = controller_ratio(air, base)
+            h = TransferFunction(np.polymul(h.num, c.num), np.polymul(h.den, c.den))
+        worst = float(np.max(h.poles().real)) if len(h.den) > 1 else -np.inf
+        if worst >= 0.0:
+            raise ProfileError(
+                self.base.path, f"loops.{spec.loop}",
+                f"the {variant} TID transform of {feature} from {self.airframe.name} would be "
+                f"unstable (pole with real part {worst:+.3g} 1/s); expected a base loop that is "
+                f"stable in the {variant} model",
+            )
+        return h
+
+    @property
+    def is_identity(self) -> bool:
+        return all(f.identity for f in self.filters.values())
+
+    def reset(self, initial: Mapping[str, Sequence[float]] | None = None) -> None:
+        """Restart every filter, at rest or at the steady state of ``initial`` inputs."""
+        for name, f in self.filters.items():
+            spec = FEATURES[name]
+            x0 = None if initial is None or name not in initial else \
+                [v - (spec.offset if i == 0 else 0.0) for i, v in enumerate(initial[name])]
+            f.reset(x0)
+
+    def step(self, feature: str, x: Sequence[float]) -> float:
+        """Transform one sample of one feature; ``x`` is the feature then its derivatives."""
+        spec = FEATURES[feature]
+        f = self.filters[feature]
+        if f.identity:
+            return float(x[0])
+        if spec.offset:
+            x = [x[0] - spec.offset, *x[1:]]
+        return f.step(x) + spec.offset
+
+    def run(self, feature: str, x: Array) -> Array:
+        """Array form of :meth:`step`: ``x`` has shape (n, 1 + measured derivatives)."""
+        spec = FEATURES[feature]
+        f = self.filters[feature]
+        x = np.asarray(x, dtype=np.float64)
+        if f.identity:
+            return np.array(x[:, 0], dtype=np.float64)
+        if spec.offset:
+            x = x.copy()
+            x[:, 0] -= spec.offset
+        return f.run(x) + spec.offset
+
+
+def _poly_str(p: Poly, var: str) -> str:
+    n = len(p) - 1
+    terms = []
+    for i, c in enumerate(p):
+        k = n - i
+        if c == 0.0:
+            continue
+        t = f"{c:.6g}" + (f"·{var}" if k == 1 else f"·{var}^{k}" if k > 1 else "")
+        terms.append(t)
+    return " + ".join(terms).replace("+ -", "− ") or "0"

@@ -1,0 +1,125 @@
+"""The TID transforms: identity, hand-derived gains, streaming = array, stability."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from companion.errors import ProfileError
+from companion.profile import load_profile, parse_profile
+from companion.tid import FEATURES, VARIANTS, TidTransform, loop_ratio, realise
+
+AIRFRAMES = Path(__file__).resolve().parent.parent / "airframes"
+BASE = load_profile(AIRFRAMES / "qdrone-base.yaml")
+HEXA = load_profile(AIRFRAMES / "f550-hexa.yaml")
+
+
+def _inputs(n: int, k: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.cumsum(rng.normal(size=(n, k)), axis=0) * 0.01
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_base_into_itself_is_the_identity(variant: str) -> None:
+    t = TidTransform(BASE, BASE, variants={f: variant for f in FEATURES})  # type: ignore[misc]
+    assert t.is_identity
+    for name, spec in FEATURES.items():
+        x = _inputs(3000, len(spec.inputs))
+        if spec.offset:
+            x[:, 0] += spec.offset
+        assert np.max(np.abs(t.run(name, x) - x[:, 0])) < 1e-9
+        if len(spec.inputs) == 1:
+            # the filter itself, not only the identity shortcut: N = D discretises to y = x
+            y = t.filters[name].run(x - spec.offset)
+            assert np.max(np.abs(y - (x[:, 0] - spec.offset))) < 1e-9
+
+
+def test_base_into_itself_filter_without_shortcut_is_identity_on_consistent_derivatives() -> None:
+    # e, ė, ë of one smooth signal: the realisation with measured derivatives gives back e.
+    fs = 1000.0
+    t = np.arange(0, 6, 1 / fs)
+    e = 0.2 * np.exp(-((t - 3) ** 2) / 0.1)
+    de = np.gradient(e, 1 / fs)
+    dde = np.gradient(de, 1 / fs)
+    for variant in ("eq14", "eq15", "full"):
+        h = loop_ratio(BASE.loops.altitude, BASE.loops.altitude, variant)  # type: ignore[arg-type]
+        f = realise(h, 3, fs)
+        f.identity = False
+        y = f.run(np.column_stack([e, de, dde]))
+        assert np.sqrt(np.mean((y - e) ** 2)) < 1e-4 * np.max(e)
+
+
+def test_dc_and_high_frequency_gains_match_hand_derivation() -> None:
+    a, b = HEXA.loops.altitude, BASE.loops.altitude
+    Kpa, Kpb = a.K_eq * HEXA.mass_kg, b.K_eq * BASE.mass_kg  # K_p = K_eq · m
+    dc = (a.K_c * Kpa) / (b.K_c * Kpb)  # static stiffness ratio: e_b/e_a = K_ca K_pa / K_cb K_pb
+    assert dc == pytest.approx(2.68917, rel=1e-5)
+    h14 = loop_ratio(a, b, "eq14")
+    assert h14.dc_gain == pytest.approx(dc, rel=1e-12)
+    assert h14.hf_gain == pytest.approx(HEXA.mass_kg / BASE.mass_kg, rel=1e-12)  # m_a / m_b
+    h15 = loop_ratio(a, b, "eq15")
+    assert h15.dc_gain == pytest.approx(dc, rel=1e-12)
+    hf15 = (b.T_p * a.K_d * Kpa + HEXA.mass_kg) / (a.T_p * b.K_d * Kpb + BASE.mass_kg)
+    assert h15.hf_gain == pytest.approx(hf15, rel=1e-12)
+    h17 = loop_ratio(a, b, "eq17")
+    assert h17.dc_gain == pytest.approx(dc, rel=1e-12)
+    hf17 = Kpa * (b.T_p * a.K_c + a.K_d) / (Kpb * (a.T_p * b.K_c + b.K_d))
+    assert h17.hf_gain == pytest.approx(hf17, rel=1e-12)
+    hfull = loop_ratio(a, b, "full", pade_order=2)
+    assert hfull.dc_gain == pytest.approx(dc, rel=1e-9)  # drag and delay vanish at s = 0
+    assert hfull.hf_gain == pytest.approx(HEXA.mass_kg / BASE.mass_kg, rel=1e-9)
+    # the discretised filters keep both gains: DC at z = 1, Nyquist ≈ high frequency
+    for h in (h14, h15, h17):
+        f = realise(h, 1, 1000.0)
+        w, resp = signal.sosfreqz(f.sos[0], worN=[0.0, np.pi])
+        assert abs(resp[0]) == pytest.approx(h.dc_gain, rel=1e-9)
+        assert abs(resp[1]) == pytest.approx(h.hf_gain, rel=1e-9)
+
+
+def test_full_variant_approaches_delay_model_as_pade_order_grows() -> None:
+    a, b = HEXA.loops.altitude, BASE.loops.altitude
+    w = np.array([0.5, 2.0, 8.0])
+    exact = []
+    for s in 1j * w:
+        def z(lp, m, s=s):  # noqa: ANN001, ANN202
+            return m * ((s**2 + s / lp.T_1) * (lp.T_p * s + 1) + lp.K_eq * (lp.K_c + lp.K_d * s)
+                        * np.exp(-lp.tau * s)) / (lp.T_p * s + 1)
+        exact.append(z(a, HEXA.mass_kg) / z(b, BASE.mass_kg))
+    err = [np.max(np.abs(loop_ratio(a, b, "full", pade_order=n)(1j * w) - exact)) for n in (1, 2, 4)]
+    assert err[2] < err[0] and err[2] < 1e-3
+
+
+def test_streaming_equals_array_form() -> None:
+    t1 = TidTransform(HEXA, BASE)
+    t2 = TidTransform(HEXA, BASE)
+    for name, spec in FEATURES.items():
+        x = _inputs(1500, len(spec.inputs), seed=3)
+        if spec.offset:
+            x[:, 0] += spec.offset
+        arr = t1.run(name, x)
+        stream = np.array([t2.step(name, list(row)) for row in x])
+        assert np.max(np.abs(arr - stream)) < 1e-10 * max(1.0, np.max(np.abs(arr)))
+
+
+def test_steady_state_reset_starts_without_transient() -> None:
+    t = TidTransform(HEXA, BASE)
+    t.reset({"e_z": [0.1, 0.0, 0.0], "zacc": [-9.5]})
+    y = t.run("e_z", np.tile([0.1, 0.0, 0.0], (200, 1)))
+    dc = t.ratios["e_z"].dc_gain
+    assert np.allclose(y, 0.1 * dc, rtol=1e-9)
+    z = t.run("zacc", np.full((200, 1), -9.5))
+    assert np.allclose(z, -9.80665 + (-9.5 + 9.80665) * t.ratios["zacc"].dc_gain, rtol=1e-9)
+
+
+def test_unstable_base_transform_is_a_profile_error() -> None:
+    # A base whose loop is stable with drag and delay, but unstable in the no-drag linear model
+    # of eq. (14): its K_d is below T_p · K_c, so the eq14 transform into it has a RHP pole.
+    text = (AIRFRAMES / "f550-hexa.yaml").read_text().replace("K_d: 7.4476", "K_d: 7.0")
+    weak = parse_profile(text, "weak-base.yaml")
+    TidTransform(BASE, weak, variants={"e_z": "full"})  # fine with drag
+    with pytest.raises(ProfileError) as err:
+        TidTransform(BASE, weak, variants={"e_z": "eq14"})
+    assert err.value.key == "loops.altitude" and "unstable" in err.value.reason
