@@ -41,7 +41,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Literal, cast, get_args
+from typing import Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -280,13 +280,14 @@ class TidTransform:
     def ratio(self, feature: str) -> TransferFunction:
         """The continuous transfer function applied to ``feature``, stability checked."""
         spec = FEATURES[feature]
-        variant = cast(Variant, self.variants[feature])
+        variant = self.variants[feature]
         air: Loop = getattr(self.airframe.loops, spec.loop)
         base: Loop = getattr(self.base.loops, spec.loop)
         h = loop_ratio(air, base, variant, pade_order=self.pade_order)
         if spec.controller:
             c = controller_ratio(air, base)
-            h = TransferFunction(np.polymul(h.num, c.num), np.polymul(h.den, c.den))
+            h = TransferFunction(np.asarray(np.polymul(h.num, c.num), dtype=np.float64),
+                                 np.asarray(np.polymul(h.den, c.den), dtype=np.float64))
         worst = float(np.max(h.poles().real)) if len(h.den) > 1 else -np.inf
         if worst >= 0.0:
             raise ProfileError(

@@ -74,7 +74,7 @@ def test_dc_and_high_frequency_gains_match_hand_derivation() -> None:
     # the discretised filters keep both gains: DC at z = 1, Nyquist ≈ high frequency
     for h in (h14, h15, h17):
         f = realise(h, 1, 1000.0)
-        w, resp = signal.sosfreqz(f.sos[0], worN=[0.0, np.pi])
+        _, resp = signal.sosfreqz(f.sos[0], worN=[0.0, np.pi])
         assert abs(resp[0]) == pytest.approx(h.dc_gain, rel=1e-9)
         assert abs(resp[1]) == pytest.approx(h.hf_gain, rel=1e-9)
 
@@ -84,7 +84,7 @@ def test_full_variant_approaches_delay_model_as_pade_order_grows() -> None:
     w = np.array([0.5, 2.0, 8.0])
     exact = []
     for s in 1j * w:
-        def z(lp, m, s=s):  # noqa: ANN001, ANN202
+        def z(lp, m, s=s):
             return m * ((s**2 + s / lp.T_1) * (lp.T_p * s + 1) + lp.K_eq * (lp.K_c + lp.K_d * s)
                         * np.exp(-lp.tau * s)) / (lp.T_p * s + 1)
         exact.append(z(a, HEXA.mass_kg) / z(b, BASE.mass_kg))

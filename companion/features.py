@@ -1,0 +1,146 @@
+"""Aligned telemetry → the physical features of the detectors (paper Table 3 and §3.1).
+
+SDP / CDDP: ``e_z`` = z_ref − z (paper frame, z up) = z_ned − z_ref,ned; its rate and
+acceleration (``e_z_rate`` from LOCAL_POSITION_NED's velocity, ``e_z_acc`` from the IMU's
+inertial acceleration) realise the TID transform (see :mod:`companion.tid`); ``acc_norm`` =
+‖a‖, the inertial acceleration with gravity removed; ``tilt`` = η, the angle of the body z axis
+from the vertical.
+
+SYT: ``roll``, ``pitch``, ``yaw`` (relative to the yaw latched at hover, wrapped to ±π), their
+Euler rates, the body specific force ``xacc``, ``yacc``, ``zacc`` (FRD, as HIGHRES_IMU gives it)
+and ``yaw_out``, the yaw-loop output read from the motors: Σ spin_i (pwm_i − pwm_min) /
+(pwm_max − pwm_min), relative to its value latched at hover (a trimmed airframe's motors are
+never perfectly balanced).
+
+The references come from POSITION_TARGET_LOCAL_NED where the autopilot streams it, else from
+:class:`HoverLatch`, which declares hover once speed and tilt have stayed inside the profile's
+limits for the settle time and latches the mean altitude, yaw and yaw output of that window.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.frames import inertial_acceleration_ned, tilt, wrap_pi
+from companion.profile import Motors, Safety
+from companion.resample import AlignedBatch
+
+Array = NDArray[np.float64]
+
+PHYSICAL = ("e_z", "acc_norm", "tilt", "roll", "pitch", "yaw", "xacc", "yacc", "zacc", "yaw_out")
+DERIVATIVES = ("e_z_rate", "e_z_acc", "roll_rate", "pitch_rate", "yaw_rate")
+
+
+@dataclass(frozen=True, slots=True)
+class References:
+    """The hover references features are measured against (NaN: not known yet)."""
+
+    z_ned: float = math.nan
+    yaw: float = math.nan
+    yaw_out: float = math.nan
+
+
+def yaw_output(batch: AlignedBatch, motors: Motors) -> Array:
+    """Σ spin_i (pwm_i − pwm_min) / (pwm_max − pwm_min) over the profile's motors."""
+    span = float(motors.pwm_max - motors.pwm_min)
+    out = np.zeros(len(batch))
+    for i, sign in enumerate(motors.spin):
+        pwm = batch.fields[f"servo{i + 1}"]
+        out += sign * (pwm - motors.pwm_min) / span
+    return out
+
+
+def compute(batch: AlignedBatch, refs: References, motors: Motors) -> dict[str, Array]:
+    """All physical features and the measured derivatives for one aligned batch."""
+    f = batch.fields
+    roll, pitch, yaw = f["roll"], f["pitch"], f["yaw"]
+    a = inertial_acceleration_ned(f["xacc"], f["yacc"], f["zacc"], roll, pitch, yaw)
+    target_z, target_vz = f["target_z"], f["target_vz"]
+    z_ref = np.where(np.isfinite(target_z), target_z, refs.z_ned)
+    vz_ref = np.where(np.isfinite(target_vz), target_vz, 0.0)
+    p, q, r = f["rollspeed"], f["pitchspeed"], f["yawspeed"]
+    sf, cf, ct, tt = np.sin(roll), np.cos(roll), np.cos(pitch), np.tan(pitch)
+    out = {
+        "e_z": f["z"] - z_ref,
+        "e_z_rate": f["vz"] - vz_ref,
+        "e_z_acc": a[:, 2],
+        "acc_norm": np.linalg.norm(a, axis=1),
+        "tilt": tilt(roll, pitch),
+        "roll": roll,
+        "pitch": pitch,
+        "yaw": wrap_pi(yaw - refs.yaw) if math.isfinite(refs.yaw) else np.full(len(batch), np.nan),
+        # Euler angle rates from body rates (ZYX)
+        "roll_rate": p + (q * sf + r * cf) * tt,
+        "pitch_rate": q * cf - r * sf,
+        "yaw_rate": (q * sf + r * cf) / ct,
+        "xacc": f["xacc"],
+        "yacc": f["yacc"],
+        "zacc": f["zacc"],
+        "yaw_out": yaw_output(batch, motors) - refs.yaw_out,
+    }
+    return {k: np.asarray(v, dtype=np.float64) for k, v in out.items()}
+
+
+class HoverLatch:
+    """Declares hover and latches the references (altitude, yaw, yaw output).
+
+    Hover: horizontal and vertical speed below ``max_speed_m_s`` and tilt below
+    ``max_tilt_deg`` continuously for ``hover_settle_s``. The latch holds until :meth:`reset`
+    (the service resets it when it leaves hover on purpose, after a release).
+    """
+
+    def __init__(self, safety: Safety, motors: Motors, rate_hz: float) -> None:
+        self.safety = safety
+        self.motors = motors
+        self.window = max(1, round(safety.hover_settle_s * rate_hz))
+        self._z: deque[float] = deque(maxlen=self.window)
+        self._yaw: deque[float] = deque(maxlen=self.window)
+        self._out: deque[float] = deque(maxlen=self.window)
+        self.refs = References()
+        self.declared_at_us: float | None = None
+
+    def reset(self) -> None:
+        self._z.clear()
+        self._yaw.clear()
+        self._out.clear()
+        self.refs = References()
+        self.declared_at_us = None
+
+    @property
+    def hovering(self) -> bool:
+        return self.declared_at_us is not None
+
+    def update(self, batch: AlignedBatch) -> int | None:
+        """Feed a batch; the index in it where hover was declared, if it was declared now."""
+        if self.hovering:
+            return None
+        f = batch.fields
+        speed = np.sqrt(f["vx"] ** 2 + f["vy"] ** 2 + f["vz"] ** 2)
+        ok = (speed <= self.safety.max_speed_m_s) & (
+            tilt(f["roll"], f["pitch"]) <= math.radians(self.safety.max_tilt_deg))
+        yaw_out = yaw_output(batch, self.motors)
+        for i in range(len(batch)):
+            if not ok[i]:
+                self._z.clear()
+                self._yaw.clear()
+                self._out.clear()
+                continue
+            self._z.append(float(f["z"][i]))
+            self._yaw.append(float(f["yaw"][i]))
+            self._out.append(float(yaw_out[i]))
+            if len(self._z) == self.window:
+                yaws = np.unwrap(np.asarray(self._yaw))
+                out = np.asarray(self._out)
+                self.refs = References(
+                    z_ned=float(np.mean(self._z)),
+                    yaw=float(wrap_pi(np.mean(yaws))),
+                    yaw_out=float(np.mean(out)) if np.all(np.isfinite(out)) else 0.0,
+                )
+                self.declared_at_us = float(batch.time_us[i])
+                return i
+        return None

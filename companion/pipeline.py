@@ -1,0 +1,151 @@
+"""Telemetry → aligned TID samples → physical features → TID features, for a batch at a time.
+
+This is the front half of the detection path of DESIGN.md: the aligner brings the streams onto
+the TID clock (:mod:`companion.resample`), the hover latch provides the references,
+:mod:`companion.features` computes the physical features, :mod:`companion.tid` maps them into
+the base's domain. Pure: no clock, no I/O, no asyncio. The same object serves a live link and
+the replay of a ``.tlog``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion import features
+from companion.features import HoverLatch
+from companion.messages import Heartbeat, Received
+from companion.profile import Profile
+from companion.resample import AlignedBatch, Aligner, AlignerConfig
+from companion.tid import FEATURES, TidTransform, Variant
+
+Array = NDArray[np.float64]
+
+MAV_AUTOPILOT_INVALID = 8
+
+
+@dataclass(frozen=True, slots=True)
+class FeatureBatch:
+    """Consecutive TID samples: physical features and their TID-domain versions."""
+
+    time_us: Array
+    physical: dict[str, Array]
+    tid: dict[str, Array]
+    segment_start: bool
+
+    def __len__(self) -> int:
+        return int(self.time_us.shape[0])
+
+
+@dataclass
+class Binding:
+    """The autopilot whose messages are used; every other sender is ignored (and counted)."""
+
+    system_id: int | None = None
+    component_id: int | None = None
+    ignored: int = 0
+
+    def accepts(self, rx: Received) -> bool:
+        if self.system_id is None:
+            m = rx.message
+            if isinstance(m, Heartbeat) and m.autopilot != MAV_AUTOPILOT_INVALID:
+                self.system_id, self.component_id = rx.system_id, rx.component_id
+            elif not isinstance(m, Heartbeat):
+                # a log that starts without a heartbeat: bind to the first telemetry sender
+                self.system_id, self.component_id = rx.system_id, rx.component_id
+            else:
+                return False
+        if (rx.system_id, rx.component_id) == (self.system_id, self.component_id):
+            return True
+        self.ignored += 1
+        return False
+
+
+@dataclass
+class FeaturePipeline:
+    airframe: Profile
+    base: Profile
+    rate_hz: float = 1000.0
+    variants: Mapping[str, Variant] = field(default_factory=dict)
+    binding: Binding = field(default_factory=Binding)
+
+    def __post_init__(self) -> None:
+        self.aligner = Aligner(AlignerConfig(rate_hz=self.rate_hz))
+        self.transform = TidTransform(self.airframe, self.base, self.rate_hz, self.variants)
+        self.hover = HoverLatch(self.airframe.safety, self.airframe.motors, self.rate_hz)
+        self._armed: dict[str, bool] = dict.fromkeys(FEATURES, False)
+
+    def push(self, rx: Received) -> None:
+        if self.binding.accepts(rx):
+            self.aligner.push(rx.message)
+
+    def pull(self) -> list[FeatureBatch]:
+        out = []
+        for batch in self.aligner.pull():
+            if batch.segment_start:
+                self._armed = dict.fromkeys(FEATURES, False)
+                if self.aligner.stats.reboots:
+                    self.hover.reset()
+            if not self.hover.hovering:
+                i = self.hover.update(batch)
+                if i is not None and i + 1 < len(batch):
+                    out.append(self._process(_slice(batch, 0, i + 1)))
+                    batch = _slice(batch, i + 1, len(batch))
+            out.append(self._process(batch))
+        return out
+
+    def run(self, records: Iterable[Received], every: int = 256) -> list[FeatureBatch]:
+        """Offline: push everything, pulling as it goes."""
+        out: list[FeatureBatch] = []
+        for i, rx in enumerate(records):
+            self.push(rx)
+            if i % every == every - 1:
+                out.extend(self.pull())
+        out.extend(self.pull())
+        return out
+
+    def _process(self, batch: AlignedBatch) -> FeatureBatch:
+        phys = features.compute(batch, self.hover.refs, self.airframe.motors)
+        tid: dict[str, Array] = {}
+        for name, spec in FEATURES.items():
+            x = np.column_stack([phys[k] for k in spec.inputs])
+            y = np.full(len(batch), np.nan)
+            finite = np.all(np.isfinite(x), axis=1)
+            # contiguous finite runs; a run that starts after NaNs restarts the filter
+            edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
+            for a, b in zip(edges[::2], edges[1::2], strict=True):
+                if a > 0 or not self._armed[name]:
+                    x0 = [float(x[a, 0])] + [0.0] * (x.shape[1] - 1)
+                    self._reset_one(name, x0)
+                y[a:b] = self.transform.run(name, x[a:b])
+                self._armed[name] = True
+            if len(batch) and not finite[-1]:
+                self._armed[name] = False
+            tid[name] = y
+        return FeatureBatch(batch.time_us, phys, tid, batch.segment_start)
+
+    def _reset_one(self, name: str, x0: list[float]) -> None:
+        spec = FEATURES[name]
+        x0 = [x0[0] - spec.offset, *x0[1:]]
+        self.transform.filters[name].reset(x0)
+
+
+def _slice(batch: AlignedBatch, a: int, b: int) -> AlignedBatch:
+    return AlignedBatch(batch.time_us[a:b], {k: v[a:b] for k, v in batch.fields.items()},
+                        batch.segment_start and a == 0)
+
+
+def concat(batches: list[FeatureBatch]) -> FeatureBatch:
+    """Join batches (for offline analysis and CSV output)."""
+    if not batches:
+        empty = np.zeros(0)
+        return FeatureBatch(empty, {}, {}, True)
+    return FeatureBatch(
+        np.concatenate([b.time_us for b in batches]),
+        {k: np.concatenate([b.physical[k] for b in batches]) for k in batches[0].physical},
+        {k: np.concatenate([b.tid[k] for b in batches]) for k in batches[0].tid},
+        batches[0].segment_start,
+    )

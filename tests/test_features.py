@@ -1,0 +1,99 @@
+"""Frames and features against hand-computed cases."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.features import HoverLatch, References, compute, yaw_output
+from companion.frames import GRAVITY, inertial_acceleration_ned, rotation_ned_from_frd, tilt
+from companion.profile import load_profile
+from companion.resample import STREAM_FIELDS, AlignedBatch
+
+BASE = load_profile(Path(__file__).resolve().parent.parent / "airframes" / "qdrone-base.yaml")
+
+
+def batch(n: int = 5, **values: float) -> AlignedBatch:
+    fields = {name: np.full(n, 0.0) for s in STREAM_FIELDS for name in STREAM_FIELDS[s]}
+    fields["zacc"][:] = -GRAVITY
+    for s in ("target",):
+        for name in STREAM_FIELDS[s]:
+            fields[name][:] = np.nan
+    for i in range(1, 17):
+        fields[f"servo{i}"][:] = 1500.0
+    for k, v in values.items():
+        fields[k] = np.full(n, v)
+    return AlignedBatch(np.arange(n) * 1000.0, fields, True)
+
+
+def test_level_hover_has_no_acceleration_and_no_tilt() -> None:
+    f = compute(batch(z=-1.5), References(z_ned=-1.5, yaw=0.0, yaw_out=0.0), BASE.motors)
+    assert np.allclose(f["acc_norm"], 0.0, atol=1e-12)
+    assert np.allclose(f["tilt"], 0.0)
+    assert np.allclose(f["e_z"], 0.0)
+    assert np.allclose(f["yaw_out"], 0.0)
+
+
+def test_known_tilt_gives_its_eta() -> None:
+    # pitched 10° and yawed 70°: the tilt is 10° whatever the yaw
+    assert tilt(0.0, math.radians(10)) == pytest.approx(math.radians(10))
+    # roll 20° then pitch 30°: cos η = cos φ cos θ
+    eta = tilt(math.radians(20), math.radians(30))
+    assert eta == pytest.approx(math.acos(math.cos(math.radians(20)) * math.cos(math.radians(30))))
+    # the same η from R's third column as the paper writes it
+    r = rotation_ned_from_frd(math.radians(20), math.radians(30), 1.2)
+    assert eta == pytest.approx(math.atan2(math.hypot(r[0, 2], r[1, 2]), r[2, 2]))
+
+
+def test_tilted_hover_at_rest_has_no_acceleration() -> None:
+    # at rest while tilted the accelerometer reads gravity rotated into the body
+    roll, pitch = math.radians(8), math.radians(-5)
+    g_body = rotation_ned_from_frd(roll, pitch, 0.4).T @ np.array([0, 0, -GRAVITY])
+    a = inertial_acceleration_ned(*g_body, roll, pitch, 0.4)
+    assert np.allclose(a, 0.0, atol=1e-12)
+    f = compute(batch(roll=roll, pitch=pitch, yaw=0.4, xacc=g_body[0], yacc=g_body[1],
+                      zacc=g_body[2]), References(z_ned=0.0, yaw=0.4, yaw_out=0.0), BASE.motors)
+    assert np.allclose(f["acc_norm"], 0.0, atol=1e-12)
+    assert np.allclose(f["tilt"], math.acos(math.cos(roll) * math.cos(pitch)))
+
+
+def test_pure_vertical_acceleration_gives_its_norm() -> None:
+    # pulled down at 2 m/s² while level: specific force z = a_down − g = 2 − 9.81
+    f = compute(batch(zacc=2.0 - GRAVITY, z=-1.2), References(z_ned=-1.5, yaw=0.0, yaw_out=0.0),
+                BASE.motors)
+    assert np.allclose(f["acc_norm"], 2.0)
+    assert np.allclose(f["e_z_acc"], 2.0)  # ë_z = a_down: e_z = z_ref − z (up) grows when pulled
+    assert np.allclose(f["e_z"], 0.3)  # 30 cm below the reference (NED z larger)
+
+
+def test_target_overrides_latched_reference() -> None:
+    f = compute(batch(z=-1.0, target_z=-1.2, target_vz=0.1, vz=0.3),
+                References(z_ned=-5.0, yaw=0.0, yaw_out=0.0), BASE.motors)
+    assert np.allclose(f["e_z"], 0.2)
+    assert np.allclose(f["e_z_rate"], 0.2)
+
+
+def test_yaw_output_follows_spin_directions() -> None:
+    b = batch(servo1=1600.0, servo4=1600.0, servo2=1400.0, servo3=1400.0)
+    # QDrone: (m1 + m4) − (m2 + m3) with m = (pwm − 1000)/1000
+    assert np.allclose(yaw_output(b, BASE.motors), (0.6 + 0.6) - (0.4 + 0.4))
+
+
+def test_yaw_is_relative_to_hover_and_wrapped() -> None:
+    f = compute(batch(yaw=3.1), References(z_ned=0.0, yaw=-3.1, yaw_out=0.0), BASE.motors)
+    assert np.allclose(f["yaw"], 6.2 - 2 * math.pi)
+
+
+def test_hover_latch_declares_after_settle_time_and_latches_mean_altitude() -> None:
+    rate = 1000.0
+    latch = HoverLatch(BASE.safety, BASE.motors, rate)
+    n = int(BASE.safety.hover_settle_s * rate)
+    moving = batch(n=500, vz=1.0, z=-0.5)
+    assert latch.update(moving) is None and not latch.hovering
+    still = batch(n=n + 10, z=-1.5, yaw=0.25)
+    i = latch.update(still)
+    assert i == n - 1 and latch.hovering
+    assert latch.refs.z_ned == pytest.approx(-1.5) and latch.refs.yaw == pytest.approx(0.25)

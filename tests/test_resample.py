@@ -1,0 +1,141 @@
+"""The aligner: interpolation on the autopilot clock and each defined outcome."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from companion.messages import Attitude, HighresImu, LocalPositionNed, Message, ServoOutputRaw
+from companion.resample import AlignedBatch, Aligner, AlignerConfig
+
+
+def ramp(t_s: float) -> float:
+    return 0.1 + 0.5 * t_s
+
+
+def streams(t0: float = 10.0, t1: float = 12.0, yaw=ramp) -> list[tuple[float, Message]]:
+    """ATTITUDE 250 Hz, LOCAL_POSITION_NED 50 Hz, HIGHRES_IMU 250 Hz, servo 50 Hz, linear in t."""
+    out: list[tuple[float, Message]] = []
+    for k in range(int(t0 * 250), int(t1 * 250)):
+        t = k / 250
+        out.append((t, Attitude(round(t * 1000), ramp(t), -ramp(t), yaw(t), 0.0, 0.0, 0.0)))
+        out.append((t + 0.0001, HighresImu(round(t * 1e6), ramp(t), 0.0, -9.8, 0.0, 0.0, 0.0)))
+    for k in range(int(t0 * 50), int(t1 * 50)):
+        t = k / 50
+        out.append((t + 0.0002, LocalPositionNed(round(t * 1000), 0.0, 0.0, -ramp(t), 0.0, 0.0, 0.5)))
+        out.append((t + 0.0003, ServoOutputRaw(round(t * 1e6), 0, (1000 + k % 1000,) + (0,) * 15)))
+    out.sort(key=lambda x: x[0])
+    return out
+
+
+def run(msgs: list[Message], config: AlignerConfig | None = None) -> tuple[Aligner, list[AlignedBatch]]:
+    a = Aligner(config)
+    return a, a.align_all(msgs, every=7)
+
+
+def joined(batches: list[AlignedBatch], name: str) -> np.ndarray:
+    return np.concatenate([b.fields[name] for b in batches])
+
+
+def test_linear_signals_are_interpolated_exactly_on_the_tid_clock() -> None:
+    a, batches = run([m for _, m in streams()])
+    t = np.concatenate([b.time_us for b in batches]) / 1e6
+    assert np.allclose(np.diff(t), 1e-3)
+    assert t[0] >= 10.0 and t[-1] <= 12.0 and len(t) > 1900
+    assert np.allclose(joined(batches, "roll"), ramp(t), atol=1e-9)
+    assert np.allclose(joined(batches, "z"), -ramp(t), atol=1e-9)
+    assert np.allclose(joined(batches, "xacc"), ramp(t), atol=1e-9)
+    assert a.stats.duplicate == a.stats.late == a.stats.gaps == 0
+    assert batches[0].segment_start and not any(b.segment_start for b in batches[1:])
+
+
+def test_rate_is_configurable() -> None:
+    _, batches = run([m for _, m in streams()], AlignerConfig(rate_hz=200.0))
+    t = np.concatenate([b.time_us for b in batches])
+    assert np.allclose(np.diff(t), 5000.0)
+
+
+def test_duplicates_and_reordering_do_not_change_the_output() -> None:
+    msgs = [m for _, m in streams()]
+    _, ref = run(msgs)
+    rng = np.random.default_rng(1)
+    noisy = list(msgs)
+    for i in rng.choice(len(noisy) - 1, 40, replace=False):
+        noisy.insert(int(i), noisy[int(i)])  # duplicates
+    att = [i for i, m in enumerate(noisy) if isinstance(m, Attitude)]
+    for i, j in zip(att[3::29], att[4::29], strict=False):  # two ATTITUDEs swapped on the link
+        noisy[i], noisy[j] = noisy[j], noisy[i]
+    a, got = run(noisy)
+    assert a.stats.duplicate >= 40
+    assert a.stats.reordered > 0
+    assert np.allclose(joined(got, "roll"), joined(ref, "roll"))
+    assert np.allclose(joined(got, "z"), joined(ref, "z"))
+
+
+def test_a_gap_in_one_stream_splits_the_segment_and_is_reported() -> None:
+    msgs = [m for _, m in streams(10, 14) if not (isinstance(m, LocalPositionNed)
+                                               and 11.0 < m.time_boot_ms / 1000 < 11.5)]
+    a, batches = run(msgs)
+    t = np.concatenate([b.time_us for b in batches]) / 1e6
+    assert not np.any((t > 11.0) & (t < 11.48))  # no tick invented inside the gap
+    assert a.stats.gaps == 1 and a.events[0].kind == "gap" and a.events[0].stream == "position"
+    starts = [b.time_us[0] / 1e6 for b in batches if b.segment_start]
+    assert len(starts) == 2 and 11.48 <= starts[1] <= 11.5
+
+
+def test_a_stopped_stream_holds_the_clock() -> None:
+    msgs = [m for _, m in streams(10, 12) if not (isinstance(m, HighresImu) and m.time_usec > 11e6)]
+    _, batches = run(msgs)
+    t = np.concatenate([b.time_us for b in batches]) / 1e6
+    assert t[-1] <= 11.0 + 1e-9  # nothing past the last IMU sample is made up
+
+
+def test_reboot_restarts_on_the_new_clock() -> None:
+    before = [m for _, m in streams(30, 31)]
+    after = [m for _, m in streams(0.5, 2.0)]
+    a, batches = run(before + after)
+    assert a.stats.reboots == 1 and any(e.kind == "reboot" for e in a.events)
+    t = np.concatenate([b.time_us for b in batches]) / 1e6
+    assert t.max() <= 31 and np.any(t < 2.0)
+    post = [b for b in batches if b.time_us[0] < 5e6]
+    assert post[0].segment_start
+    assert np.allclose(joined(post, "roll"), ramp(np.concatenate([b.time_us for b in post]) / 1e6))
+
+
+def test_a_single_corrupt_old_timestamp_is_not_a_reboot() -> None:
+    msgs = [m for _, m in streams(20, 22)]
+    msgs.insert(300, Attitude(1000, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    a, batches = run(msgs)
+    assert a.stats.reboots == 0
+    t = np.concatenate([b.time_us for b in batches]) / 1e6
+    assert np.allclose(joined(batches, "roll"), ramp(t))
+
+
+def test_yaw_is_interpolated_across_the_wrap() -> None:
+    def yaw(t: float) -> float:
+        return (math.pi - 0.01 + 0.2 * (t - 10) + math.pi) % (2 * math.pi) - math.pi
+
+    _, batches = run([m for _, m in streams(10, 11, yaw=yaw)])
+    t = np.concatenate([b.time_us for b in batches]) / 1e6
+    got = joined(batches, "yaw")
+    want = np.array([yaw(x) for x in t])
+    assert np.max(np.abs((got - want + math.pi) % (2 * math.pi) - math.pi)) < 1e-9
+
+
+def test_optional_stream_is_held_and_goes_stale() -> None:
+    msgs = [m for _, m in streams(10, 13) if not (isinstance(m, ServoOutputRaw)
+                                               and m.time_usec > 11e6)]
+    _, batches = run(msgs)
+    t = np.concatenate([b.time_us for b in batches]) / 1e6
+    s = joined(batches, "servo1")
+    assert np.all(np.isfinite(s[t < 12.0]))
+    assert np.all(np.isnan(s[t > 12.01]))
+
+
+def test_non_finite_samples_are_dropped_and_counted() -> None:
+    msgs = [m for _, m in streams(10, 11)]
+    msgs.insert(100, Attitude(10_401, math.nan, 0.0, 0.0, 0.0, 0.0, 0.0))
+    a, batches = run(msgs)
+    assert a.stats.non_finite == 1
+    assert all(np.all(np.isfinite(b.fields["roll"])) for b in batches)
