@@ -5,8 +5,16 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, cast
+
+import numpy as np
 
 from companion.errors import CompanionError
+
+if TYPE_CHECKING:
+    from companion.pipeline import FeatureBatch
+    from companion.tid import Variant
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
@@ -26,6 +34,88 @@ def _cmd_check(args: argparse.Namespace) -> int:
     return status
 
 
+def _default_base() -> str:
+    """The shipped base profile: ./airframes/qdrone-base.yaml, else the one beside the package."""
+    local = Path("airframes/qdrone-base.yaml")
+    if local.exists():
+        return str(local)
+    return str(Path(__file__).resolve().parent.parent / "airframes" / "qdrone-base.yaml")
+
+
+def _variants(items: list[str]) -> dict[str, Variant]:
+    from companion.tid import FEATURES, VARIANTS
+
+    out: dict[str, Variant] = {}
+    for item in items:
+        name, _, v = item.partition("=")
+        if name not in FEATURES or v not in VARIANTS:
+            raise SystemExit(f"error: --variant {item!r}: expected FEATURE=VARIANT with FEATURE one of "
+                             f"{sorted(FEATURES)} and VARIANT one of {list(VARIANTS)}")
+        out[name] = cast(Variant, v)
+    return out
+
+
+def _cmd_tid_show(args: argparse.Namespace) -> int:
+    from companion.profile import load_profile
+    from companion.tid import FEATURES, VARIANTS, TidTransform, loop_ratio
+    from companion.tidplot import bode_plot
+
+    air, base = load_profile(args.airframe), load_profile(args.base)
+    t = TidTransform(air, base, args.rate, _variants(args.variant))
+    print(f"TID transform {air.name} -> {base.name} at {args.rate:g} Hz")
+    print(f"{'feature':<9} {'loop':<9} {'variant':<7} {'DC gain':>9} {'HF gain':>9}  H(s)")
+    for name, spec in FEATURES.items():
+        h = t.ratios[name]
+        print(f"{name:<9} {spec.loop:<9} {t.variants[name]:<7} {h.dc_gain:>9.4g} {h.hf_gain:>9.4g}  "
+              f"{h.describe()}")
+    print("\nEvery variant, per loop (E_base / E_airframe):")
+    for loop in ("altitude", "tilt", "yaw"):
+        for v in VARIANTS:
+            h = loop_ratio(getattr(air.loops, loop), getattr(base.loops, loop), v)
+            poles = ", ".join(f"{p:.3g}" for p in sorted(h.poles(), key=lambda z: z.real)[-3:])
+            print(f"  {loop:<9} {v:<5} DC {h.dc_gain:.4g}  HF {h.hf_gain:.4g}  slowest poles {poles}")
+    out = Path(args.out or f"tid-{air.name}-to-{base.name}.png")
+    bode_plot(air, base, out)
+    print(f"\nBode plot written to {out}")
+    return 0
+
+
+def _cmd_tid_apply(args: argparse.Namespace) -> int:
+    from companion.pipeline import FeaturePipeline, concat
+    from companion.profile import load_profile
+    from companion.tlog import read_tlog
+
+    air, base = load_profile(args.airframe), load_profile(args.base)
+    pipe = FeaturePipeline(air, base, args.rate, _variants(args.variant))
+    reader = read_tlog(args.log)
+    batches = pipe.run(r.received for r in reader)
+    fb = concat(batches)
+    out = Path(args.out or Path(args.log).with_suffix(".tid.csv"))
+    write_feature_csv(out, fb)
+    st = pipe.aligner.stats
+    print(f"{args.log}: {reader.stats.records} records, {len(fb)} TID samples at {args.rate:g} Hz "
+          f"-> {out}")
+    print(f"  aligner: duplicates {st.duplicate}, reordered {st.reordered}, late {st.late}, "
+          f"gaps {st.gaps}, reboots {st.reboots}; other senders ignored {pipe.binding.ignored}")
+    if pipe.hover.declared_at_us is None:
+        print("  hover was never declared and no POSITION_TARGET_LOCAL_NED was streamed: "
+              "e_z is empty (no altitude reference)")
+    return 0
+
+
+def write_feature_csv(path: Path, fb: FeatureBatch) -> None:
+    """One row per TID sample: time_boot_ms, the physical features, then the TID ones."""
+    from companion.features import PHYSICAL
+
+    cols = ["time_boot_ms", *PHYSICAL, *(f"tid_{n}" for n in PHYSICAL)]
+    data = np.column_stack([fb.time_us / 1000.0, *(fb.physical[n] for n in PHYSICAL),
+                            *(fb.tid[n] for n in PHYSICAL)]) if len(fb) else np.zeros((0, len(cols)))
+    try:
+        np.savetxt(path, data, delimiter=",", header=",".join(cols), comments="", fmt="%.9g")
+    except OSError as exc:
+        raise SystemExit(f"error: cannot write {path}: {exc.strerror or exc}") from None
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     print("companion demo: the live service against the simulated autopilot is not built yet.")
     print("What works now: `companion check`, `companion tid`, `companion sim` (see README).")
@@ -39,6 +129,21 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("check", help="validate airframe profiles and print the verdict")
     p.add_argument("profiles", nargs="+", metavar="PROFILE")
     p.set_defaults(func=_cmd_check)
+
+    tid = sub.add_parser("tid", help="the TID transform: show it, apply it to a log")
+    tsub = tid.add_subparsers(dest="tid_command", required=True)
+    for name, helptext in (("show", "print each transfer function and write a Bode plot"),
+                           ("apply", "write physical and TID features of a .tlog to CSV")):
+        p = tsub.add_parser(name, help=helptext)
+        if name == "apply":
+            p.add_argument("log", metavar="LOG.tlog")
+        p.add_argument("--airframe", required=True, help="airframe profile (YAML)")
+        p.add_argument("--base", default=_default_base(), help="base profile (default: %(default)s)")
+        p.add_argument("--rate", type=float, default=1000.0, help="TID rate in Hz (default 1000)")
+        p.add_argument("--variant", action="append", default=[], metavar="FEATURE=VARIANT",
+                       help="override a feature's transform variant (eq14, eq15, eq17, full)")
+        p.add_argument("--out", help="output file (PNG for show, CSV for apply)")
+        p.set_defaults(func=_cmd_tid_show if name == "show" else _cmd_tid_apply)
 
     p = sub.add_parser("demo", help="run the service against the built-in simulated autopilot")
     p.set_defaults(func=_cmd_demo)

@@ -9,7 +9,7 @@ import pytest
 from scipy import signal
 
 from companion.errors import ProfileError
-from companion.profile import load_profile, parse_profile
+from companion.profile import Loop, load_profile, parse_profile
 from companion.tid import FEATURES, VARIANTS, TidTransform, loop_ratio, realise
 
 AIRFRAMES = Path(__file__).resolve().parent.parent / "airframes"
@@ -123,3 +123,33 @@ def test_unstable_base_transform_is_a_profile_error() -> None:
     with pytest.raises(ProfileError) as err:
         TidTransform(BASE, weak, variants={"e_z": "eq14"})
     assert err.value.key == "loops.altitude" and "unstable" in err.value.reason
+
+
+def _linear_response(loop: Loop, mass: float, force: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """e, ė, ë of the paper's linear loop (no drag, no delay) for an external force."""
+    from companion.loopmodel import impedance
+
+    z, d = impedance(loop.K_c, loop.K_d, loop.K_eq, loop.T_p, mass)
+    # E(s) = −F(s) (T_p s + 1) / Z(s); ė and ë by multiplying the numerator by s, s²
+    out = []
+    for k in range(3):
+        num = np.polymul(-d, [1.0] + [0.0] * k)
+        _, y, _ = signal.lsim(signal.lti(num, z), force, t)
+        out.append(y)
+    return np.column_stack(out)
+
+
+def test_fourth_order_maps_hexa_e_z_onto_base_for_the_same_force_analytic() -> None:
+    fs = 1000.0
+    t = np.arange(0, 12, 1 / fs)
+    force = 4.0 * np.where((t > 2) & (t < 2.8), np.sin(np.pi * (t - 2) / 0.8) ** 2, 0.0)
+    hexa = _linear_response(HEXA.loops.altitude, HEXA.mass_kg, force, t)
+    base = _linear_response(BASE.loops.altitude, BASE.mass_kg, force, t)
+    h = loop_ratio(HEXA.loops.altitude, BASE.loops.altitude, "eq14")
+    for n_inputs in (1, 3):  # directly on e, and realised with the measured ė and ë
+        y = realise(h, n_inputs, fs).run(hexa[:, :n_inputs])
+        rms = np.sqrt(np.mean((y - base[:, 0]) ** 2)) / np.sqrt(np.mean(base[:, 0] ** 2))
+        assert rms < 0.01, (n_inputs, rms)
+    # and without the transform the two airframes differ grossly
+    raw = np.sqrt(np.mean((hexa[:, 0] - base[:, 0]) ** 2)) / np.sqrt(np.mean(base[:, 0] ** 2))
+    assert raw > 0.3
