@@ -6,7 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, cast
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -51,7 +51,7 @@ def _variants(items: list[str]) -> dict[str, Variant]:
         if name not in FEATURES or v not in VARIANTS:
             raise SystemExit(f"error: --variant {item!r}: expected FEATURE=VARIANT with FEATURE one of "
                              f"{sorted(FEATURES)} and VARIANT one of {list(VARIANTS)}")
-        out[name] = cast(Variant, v)
+        out[name] = v
     return out
 
 

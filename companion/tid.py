@@ -41,7 +41,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -65,7 +65,7 @@ class TransferFunction:
     num: Poly
     den: Poly
 
-    def __call__(self, s: complex | NDArray[np.complex128]) -> NDArray[np.complex128]:
+    def __call__(self, s: complex | NDArray[np.complexfloating[Any, Any]]) -> NDArray[np.complex128]:
         return np.asarray(np.polyval(self.num, s) / np.polyval(self.den, s), dtype=np.complex128)
 
     @property
