@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint install clean
+.PHONY: demo test lint install clean broker
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -23,7 +23,15 @@ lint: $(STAMP)
 	$(BIN)/ruff check companion tests bench
 	$(BIN)/mypy companion
 
-test: $(STAMP)
+# The MQTT tests need a real mosquitto broker: installed from Debian when missing and root.
+broker:
+	@command -v mosquitto >/dev/null 2>&1 || [ -x /usr/sbin/mosquitto ] || \
+	  { if [ "$$(id -u)" = 0 ]; then \
+	      (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mosquitto >/dev/null) \
+	      || echo "warning: could not install mosquitto; MQTT tests will be skipped"; \
+	    else echo "note: mosquitto missing and not root; MQTT tests will be skipped"; fi; }
+
+test: $(STAMP) broker
 	$(BIN)/ruff check companion tests bench
 	$(BIN)/mypy companion
 	$(BIN)/python -m pytest
