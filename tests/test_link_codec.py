@@ -1,0 +1,337 @@
+"""The MAVLink codec in companion.link: encode, Encoder, Parser."""
+
+from __future__ import annotations
+
+import random
+import struct
+import time
+from dataclasses import fields
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pymavlink.dialects.v20 import common as mavlink2
+
+from companion import link
+from companion.messages import (
+    Attitude,
+    Heartbeat,
+    HighresImu,
+    LocalPositionNed,
+    Message,
+    PositionTargetLocalNed,
+    Received,
+    ServoOutputRaw,
+)
+
+SAMPLES: list[Message] = [
+    Heartbeat(type=2, autopilot=3, base_mode=217, custom_mode=5, system_status=4),
+    Attitude(123_456, 0.0123, -0.0456, 3.1, 0.1, -0.2, 0.3),
+    LocalPositionNed(123_460, 1.25, -2.5, -10.1, 0.01, -0.02, 0.5),
+    ServoOutputRaw(4_000_000_000, 0, (1100, 1200, 1300, 1400, 1500, 1600, 1700, 1800) + (1900,) * 8),
+    PositionTargetLocalNed(123_470, 1, 0b0000_1111_1100_0000, 1.0, -2.0, -10.0, 0.1, 0.2, -0.3),
+    HighresImu(1_700_000_000_123_456, 0.12, -0.05, -9.79, 0.001, -0.002, 0.0031),
+]
+
+
+def assert_same(expected: Message, got: Message) -> None:
+    """Field-by-field equality; floats travel as float32 (relative error <= 2**-24)."""
+    assert type(got) is type(expected)
+    for f in fields(expected):
+        want, have = getattr(expected, f.name), getattr(got, f.name)
+        if isinstance(want, float):
+            assert have == pytest.approx(want, rel=1e-7, abs=1e-38), f.name
+        else:
+            assert have == want, f.name
+
+
+def stream(messages: list[Message], system_id: int = 1, component_id: int = 1) -> list[bytes]:
+    encoder = link.Encoder(system_id, component_id)
+    return [encoder.encode(m) for m in messages]
+
+
+def parse_all(data: bytes) -> tuple[list[Received], link.ParserStats]:
+    parser = link.Parser()
+    out = parser.feed(data)
+    return out, parser.stats
+
+
+def v1_frame(
+    msg_id: int, crc_extra: int, payload: bytes, *, seq: int = 0, sys: int = 1, comp: int = 1
+) -> bytes:
+    """A MAVLink 1 frame built by hand, as a MAVLink 1 autopilot sends it (no extensions)."""
+    body = bytes([len(payload), seq, sys, comp, msg_id]) + payload
+    crc = mavlink2.x25crc(body + bytes([crc_extra])).crc
+    return bytes([link.MAGIC_V1]) + body + struct.pack("<H", crc)
+
+
+def v2_frame_unknown_id(msg_id: int, payload: bytes, *, seq: int = 0) -> bytes:
+    """A well-formed MAVLink 2 frame of a message id no dialect here knows (CRC extra 0)."""
+    body = bytes([len(payload), 0, 0, seq, 1, 1]) + msg_id.to_bytes(3, "little") + payload
+    crc = mavlink2.x25crc(body + b"\x00").crc
+    return bytes([link.MAGIC_V2]) + body + struct.pack("<H", crc)
+
+
+# --- encode / Encoder -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("message", SAMPLES, ids=lambda m: type(m).__name__)
+def test_every_message_type_round_trips(message: Message) -> None:
+    frame = link.encode(message, system_id=42, component_id=191, seq=7)
+    out, stats = parse_all(frame)
+    assert len(out) == 1
+    assert (out[0].system_id, out[0].component_id) == (42, 191)
+    assert_same(message, out[0].message)
+    assert stats == link.ParserStats(frames=1, messages=1)
+
+
+def test_encode_writes_a_mavlink2_header_with_ids_and_seq() -> None:
+    frame = link.encode(SAMPLES[1], system_id=42, component_id=191, seq=200)
+    assert frame[0] == link.MAGIC_V2
+    assert (frame[4], frame[5], frame[6]) == (200, 42, 191)
+    assert int.from_bytes(frame[7:10], "little") == 30
+    assert link.frame_length(frame) == len(frame)
+
+
+float32s = st.floats(width=32, allow_nan=False, allow_infinity=False)
+u8, u16, u32 = (st.integers(0, 2**k - 1) for k in (8, 16, 32))
+any_message = st.one_of(
+    st.builds(Heartbeat, u8, u8, u8, u32, u8),
+    st.builds(Attitude, u32, float32s, float32s, float32s, float32s, float32s, float32s),
+    st.builds(LocalPositionNed, u32, float32s, float32s, float32s, float32s, float32s, float32s),
+    st.builds(ServoOutputRaw, u32, u8, st.lists(u16, max_size=16).map(tuple)),
+    st.builds(PositionTargetLocalNed, u32, u8, u16, *[float32s] * 6),
+    st.builds(HighresImu, st.integers(0, 2**64 - 1), *[float32s] * 6),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(any_message, u8, u8, u8)
+def test_float32_values_round_trip_exactly(message: Message, sys: int, comp: int, seq: int) -> None:
+    out, _ = parse_all(link.encode(message, system_id=sys, component_id=comp, seq=seq))
+    if isinstance(message, ServoOutputRaw):
+        message = ServoOutputRaw(
+            message.time_usec, message.port, message.servo + (0,) * (16 - len(message.servo))
+        )
+    assert out == [Received(sys, comp, message)]
+
+
+def test_servo_output_pads_to_16_channels_and_keeps_the_extension_channels() -> None:
+    (got,), _ = parse_all(link.encode(ServoOutputRaw(1, 2, (1500,) * 4), system_id=1, component_id=1, seq=0))
+    assert got.message == ServoOutputRaw(1, 2, (1500,) * 4 + (0,) * 12)
+    servo = tuple(range(1001, 1017))
+    (got,), _ = parse_all(link.encode(ServoOutputRaw(1, 2, servo), system_id=1, component_id=1, seq=0))
+    assert got.message == ServoOutputRaw(1, 2, servo)
+
+
+def test_encode_fills_the_fields_we_do_not_model() -> None:
+    mav = mavlink2.MAVLink(None)
+    imu = mav.decode(bytearray(link.encode(SAMPLES[5], system_id=1, component_id=1, seq=0)))
+    assert imu.fields_updated == 0b11_1111  # x/y/z acc and x/y/z gyro
+    assert (imu.xmag, imu.ymag, imu.zmag, imu.abs_pressure, imu.diff_pressure) == (0, 0, 0, 0, 0)
+    assert (imu.pressure_alt, imu.temperature) == (0, 0)
+    target = mav.decode(bytearray(link.encode(SAMPLES[4], system_id=1, component_id=1, seq=0)))
+    assert (target.afx, target.afy, target.afz, target.yaw, target.yaw_rate) == (0, 0, 0, 0, 0)
+    heartbeat = mav.decode(bytearray(link.encode(SAMPLES[0], system_id=1, component_id=1, seq=0)))
+    assert heartbeat.mavlink_version == 3
+
+
+def test_encode_rejects_what_does_not_fit_the_wire() -> None:
+    with pytest.raises(ValueError, match="at most 16"):
+        link.encode(ServoOutputRaw(0, 0, (1500,) * 17), system_id=1, component_id=1, seq=0)
+    with pytest.raises(ValueError, match="does not fit"):
+        link.encode(ServoOutputRaw(2**32, 0, ()), system_id=1, component_id=1, seq=0)
+    with pytest.raises(ValueError, match="seq=256"):
+        link.encode(SAMPLES[0], system_id=1, component_id=1, seq=256)
+    with pytest.raises(ValueError, match="system_id=-1"):
+        link.Encoder(-1, 1)
+
+
+def test_encoder_numbers_frames_mod_256() -> None:
+    encoder = link.Encoder(1, 1)
+    seqs = [encoder.encode(SAMPLES[0])[4] for _ in range(258)]
+    assert seqs == [*range(256), 0, 1]
+    assert encoder.seq == 2
+
+
+# --- Parser: chunking -------------------------------------------------------------------------
+
+
+def test_frames_split_byte_by_byte_are_reassembled() -> None:
+    data = b"".join(stream(SAMPLES * 3))
+    parser = link.Parser()
+    out = [r for i in range(len(data)) for r in parser.feed(data[i : i + 1])]
+    assert len(out) == len(SAMPLES) * 3
+    for want, got in zip(SAMPLES * 3, out, strict=True):
+        assert_same(want, got.message)
+    assert parser.stats == link.ParserStats(frames=18, messages=18)
+    assert parser.buffered == 0
+
+
+def test_random_chunks_give_the_same_messages_as_one_feed() -> None:
+    data = b"".join(stream(SAMPLES * 20))
+    whole, _ = parse_all(data)
+    rng = random.Random(1)
+    parser = link.Parser()
+    out: list[Received] = []
+    pos = 0
+    while pos < len(data):
+        size = rng.randint(0, 100)
+        out += parser.feed(data[pos : pos + size])
+        pos += size
+    assert out == whole
+    assert len(whole) == len(SAMPLES) * 20
+
+
+def test_messages_from_several_senders_keep_their_ids() -> None:
+    data = b"".join(a + b for a, b in zip(stream(SAMPLES, 1, 1), stream(SAMPLES, 255, 190), strict=True))
+    out, _ = parse_all(data)
+    assert [(r.system_id, r.component_id) for r in out] == [(1, 1), (255, 190)] * len(SAMPLES)
+
+
+# --- Parser: bad input ----------------------------------------------------------------------------
+
+
+def test_mavlink1_frames_mixed_with_mavlink2_are_parsed() -> None:
+    mav = mavlink2.MAVLink(None, srcSystem=3, srcComponent=4)
+    attitude = SAMPLES[1]
+    assert isinstance(attitude, Attitude)
+    v1_attitude = mavlink2.MAVLink_attitude_message(
+        attitude.time_boot_ms, attitude.roll, attitude.pitch, attitude.yaw,
+        attitude.rollspeed, attitude.pitchspeed, attitude.yawspeed,
+    ).pack(mav, force_mavlink1=True)  # fmt: skip
+    assert v1_attitude[0] == link.MAGIC_V1
+    # SERVO_OUTPUT_RAW as a MAVLink 1 sender has it: 8 channels, no extension fields.
+    servo_payload = struct.pack("<I8HB", 99, *range(1100, 1900, 100), 1)
+    v1_servo = v1_frame(36, mavlink2.MAVLink_servo_output_raw_message.crc_extra, servo_payload, sys=3, comp=4)
+    v2 = stream(SAMPLES[:2])
+    out, stats = parse_all(v2[0] + v1_attitude + v2[1] + v1_servo)
+    assert [type(r.message) for r in out] == [Heartbeat, Attitude, Attitude, ServoOutputRaw]
+    assert_same(attitude, out[1].message)
+    assert (out[1].system_id, out[1].component_id) == (3, 4)
+    assert out[3].message == ServoOutputRaw(99, 1, (*range(1100, 1900, 100), *(0,) * 8))
+    assert stats.corrupt == stats.garbage_bytes == 0
+
+
+def test_garbage_between_frames_is_skipped_and_counted() -> None:
+    frames = stream(SAMPLES)
+    garbage = [b"\x00\x01hello", bytes(range(256)), b"\xfe", b"\xfd\xfd\xfd", b""]
+    data = b"".join(g + f for g, f in zip([*garbage, b""], frames, strict=True))
+    out, stats = parse_all(data)
+    assert [r.message for r in out] == [r.message for r in parse_all(b"".join(frames))[0]]
+    assert stats.garbage_bytes == sum(map(len, garbage))
+    assert stats.messages == len(SAMPLES)
+
+
+@pytest.mark.parametrize(
+    "where", [1, 2, 4, 5, 12, -1], ids=["len", "incompat", "seq", "sysid", "payload", "crc"]
+)
+def test_one_corrupt_frame_loses_only_itself(where: int) -> None:
+    frames = stream(SAMPLES)
+    bad = bytearray(frames[2])
+    bad[where] ^= 0xA5
+    data = b"".join(frames[:2]) + bytes(bad) + b"".join(frames[3:])
+    out, stats = parse_all(data)
+    assert [r.message for r in out] == [r.message for r in parse_all(b"".join(frames[:2] + frames[3:]))[0]]
+    assert stats.corrupt == 1
+    assert stats.garbage_bytes == len(bad)
+
+
+def test_length_byte_corrupted_upwards_does_not_swallow_the_next_frame() -> None:
+    # pymavlink's own parse_buffer loses the frame after this one (it consumes 40 + 100 bytes).
+    frames = stream(SAMPLES[1:2] * 4)
+    bad = bytearray(frames[0])
+    bad[1] += 100
+    out, stats = parse_all(bytes(bad) + b"".join(frames[1:]))
+    assert len(out) == 3
+    assert stats.corrupt == 1
+
+
+def test_start_byte_with_an_unknown_id_in_garbage_does_not_swallow_the_next_frame() -> None:
+    # 0xFD, length 20, flags 0, then an id no dialect knows: pymavlink accepts it uncheckable.
+    garbage = bytes([0xFD, 20, 0, 0, 0, 1, 1, 0x11, 0x22, 0x33]) + b"\x00" * 5
+    frames = stream(SAMPLES)
+    out, stats = parse_all(garbage + b"".join(frames))
+    assert len(out) == len(SAMPLES)
+    assert stats.garbage_bytes == len(garbage)
+
+
+def test_unknown_message_ids_are_skipped_and_counted() -> None:
+    frames = stream(SAMPLES)
+    unknown = v2_frame_unknown_id(0x012345, b"\x01\x02\x03\x04")
+    out, stats = parse_all(frames[0] + unknown + b"".join(frames[1:]))
+    assert len(out) == len(SAMPLES)
+    assert stats.unknown_id == 1
+    assert stats.frames == len(SAMPLES) + 1
+    assert stats.garbage_bytes == 0
+
+
+def test_messages_we_do_not_model_are_counted_as_other() -> None:
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    ack = mavlink2.MAVLink_command_ack_message(400, 0).pack(mav)
+    text = mavlink2.MAVLink_statustext_message(6, b"PreArm: hello").pack(mav)
+    frames = stream(SAMPLES[:2])
+    out, stats = parse_all(ack + frames[0] + text + frames[1])
+    assert [type(r.message) for r in out] == [Heartbeat, Attitude]
+    assert (stats.other, stats.frames, stats.messages) == (2, 4, 2)
+
+
+def test_signed_mavlink2_frames_are_parsed() -> None:
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    mav.signing.secret_key = bytes(range(32))
+    mav.signing.sign_outgoing = True
+    signed = mavlink2.MAVLink_attitude_message(1, 0.5, 0.25, 0.125, 0, 0, 0).pack(mav)
+    assert signed[2] & 0x01
+    out, stats = parse_all(signed + stream(SAMPLES[:1])[0])
+    assert [r.message for r in out] == [Attitude(1, 0.5, 0.25, 0.125, 0, 0, 0), SAMPLES[0]]
+    assert stats.garbage_bytes == 0
+
+
+def test_truncated_frames_are_skipped_and_a_truncated_tail_waits() -> None:
+    frames = stream(SAMPLES)
+    data = frames[0] + frames[1][:15] + b"".join(frames[2:]) + frames[1][:20]
+    parser = link.Parser()
+    out = parser.feed(data)
+    assert [r.message for r in out] == [r.message for r in parse_all(frames[0] + b"".join(frames[2:]))[0]]
+    assert parser.stats.corrupt == 1
+    assert parser.buffered == 20
+
+
+def test_every_single_byte_corruption_loses_at_most_one_message() -> None:
+    frames = stream(SAMPLES * 2)
+    data = b"".join(frames)
+    clean = [r.message for r in parse_all(data)[0]]
+    for pos in range(len(data)):
+        for flip in (0x01, 0x80, 0xFF):
+            bad = bytearray(data)
+            bad[pos] ^= flip
+            got = [r.message for r in parse_all(bytes(bad))[0]]
+            # The survivors are the clean messages minus at most one (a flipped float in the
+            # payload gives a CRC failure, never a wrong value).
+            assert len(got) >= len(clean) - 1, (pos, flip)
+            it = iter(clean)
+            assert all(m in it for m in got), (pos, flip)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=2000), st.integers(1, 64))
+def test_arbitrary_bytes_never_raise(data: bytes, chunk: int) -> None:
+    parser = link.Parser()
+    for i in range(0, len(data), chunk):
+        parser.feed(data[i : i + chunk])
+    stats = parser.stats
+    assert stats.garbage_bytes + parser.buffered <= len(data)
+
+
+def test_parse_speed(capsys: pytest.CaptureFixture[str]) -> None:
+    """Not a benchmark gate: prints messages/s so a regression is visible with ``-s``."""
+    data = b"".join(stream(SAMPLES * 5000))
+    parser = link.Parser()
+    start = time.perf_counter()
+    count = 0
+    for i in range(0, len(data), 4096):
+        count += len(parser.feed(data[i : i + 4096]))
+    elapsed = time.perf_counter() - start
+    assert count == len(SAMPLES) * 5000
+    with capsys.disabled():
+        print(f"\nParser: {count / elapsed:,.0f} messages/s ({count} messages, 4 KiB chunks)")
