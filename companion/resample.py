@@ -20,7 +20,8 @@ Defined outcomes (each counted in :class:`AlignerStats`, the structural ones als
 * reboot (a required stream's clock goes back by more than ``reboot_s`` twice in a row, the
   second sample after the first): everything is cleared and alignment starts again on the new
   clock;
-* a stale optional stream (nothing for ``hold_s``) reads as NaN.
+* a stale optional stream (nothing for ``hold_s``) reads as NaN;
+* SERVO_OUTPUT_RAW's 32-bit ``time_usec`` wrapping (every 71.6 minutes) is unwrapped.
 """
 
 from __future__ import annotations
@@ -145,6 +146,7 @@ class Aligner:
         self._emitted_until = -math.inf
         self._segment_start = True
         self._back: dict[str, float | None] = dict.fromkeys(STREAM_FIELDS)
+        self._servo_wrap = 0.0
 
     # ------------------------------------------------------------------ input
 
@@ -154,6 +156,11 @@ class Aligner:
         if sample is None:
             return
         stream, t, values = sample
+        if stream == "servo":  # SERVO_OUTPUT_RAW.time_usec is 32 bits: it wraps every 71.6 min
+            t += self._servo_wrap
+            if self._t[stream] and self._t[stream][-1] - t > 2.0**31:
+                self._servo_wrap += 2.0**32
+                t += 2.0**32
         if stream in REQUIRED and not all(math.isfinite(v) for v in values):
             self.stats.non_finite += 1
             return

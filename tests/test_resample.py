@@ -139,3 +139,16 @@ def test_non_finite_samples_are_dropped_and_counted() -> None:
     a, batches = run(msgs)
     assert a.stats.non_finite == 1
     assert all(np.all(np.isfinite(b.fields["roll"])) for b in batches)
+
+
+def test_servo_time_usec_wrap_is_unwrapped() -> None:
+    t0 = (2**32 - 500_000) / 1e6  # half a second before SERVO_OUTPUT_RAW's 32-bit clock wraps
+    msgs = []
+    for _, m in streams(t0, t0 + 1.5):
+        if isinstance(m, ServoOutputRaw):
+            m = ServoOutputRaw(m.time_usec % 2**32, 0, m.servo)
+        msgs.append(m)
+    a, batches = run(msgs)
+    t = np.concatenate([b.time_us for b in batches]) / 1e6
+    s = joined(batches, "servo1")
+    assert a.stats.late == 0 and np.all(np.isfinite(s[t > t0 + 0.05]))
