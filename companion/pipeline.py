@@ -90,11 +90,13 @@ class FeaturePipeline:
                 if self.aligner.stats.reboots:
                     self.hover.reset()
             if not self.hover.hovering:
+                before = self.hover.refs
                 i = self.hover.update(batch)
-                if i is not None and i + 1 < len(batch):
-                    out.append(self._process(_slice(batch, 0, i + 1)))
+                if i is not None:  # samples up to the declaration keep the old references
+                    out.append(self._process(_slice(batch, 0, i + 1), before))
                     batch = _slice(batch, i + 1, len(batch))
-            out.append(self._process(batch))
+            if len(batch):
+                out.append(self._process(batch, self.hover.refs))
         return out
 
     def run(self, records: Iterable[Received], every: int = 256) -> list[FeatureBatch]:
@@ -107,8 +109,8 @@ class FeaturePipeline:
         out.extend(self.pull())
         return out
 
-    def _process(self, batch: AlignedBatch) -> FeatureBatch:
-        phys = features.compute(batch, self.hover.refs, self.airframe.motors)
+    def _process(self, batch: AlignedBatch, refs: features.References) -> FeatureBatch:
+        phys = features.compute(batch, refs, self.airframe.motors)
         tid: dict[str, Array] = {}
         for name, spec in FEATURES.items():
             x = np.column_stack([phys[k] for k in spec.inputs])
