@@ -15,7 +15,10 @@ mass_kg: 1.5                     # measured take-off mass with the payload, on a
 #   K_eq, T_p, T_1, tau
 #                identified with DNN-MRFT (paper §2.4) or another relay / step identification:
 #                T_p propulsion time constant (s), T_1 drag time constant (s), tau total loop
-#                delay (s): propulsion, sensors, filters and code together
+#                delay (s): propulsion, sensors, filters and code together.
+#                Units: K_eq is acceleration per unit of u (K_p / M). DNN-MRFT reports the loop
+#                as K e^(−tau s) / (s (T_1 s + 1)(T_p s + 1)); in this model that K is
+#                K_eq · T_1, so enter K_eq = K / T_1 (see docs/tid.md).
 #   assumed      true when the numbers were chosen rather than identified: say so honestly;
 #                the TID transform of that loop is then only as good as the guess
 # The altitude loop's inertia is mass_kg; tilt and yaw carry their own moment of inertia
