@@ -145,6 +145,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--out", help="output file (PNG for show, CSV for apply)")
         p.set_defaults(func=_cmd_tid_show if name == "show" else _cmd_tid_apply)
 
+    from companion.sim.cli import register as register_sim
+    register_sim(sub)
+
     p = sub.add_parser("demo", help="run the service against the built-in simulated autopilot")
     p.set_defaults(func=_cmd_demo)
     return parser
