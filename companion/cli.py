@@ -117,8 +117,38 @@ def write_feature_csv(path: Path, fb: FeatureBatch) -> None:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    print("companion demo: the live service against the simulated autopilot is not built yet.")
-    print("What works now: `companion check`, `companion tid`, `companion sim` (see README).")
+    """What the foundation does today, end to end: simulate, align, features, TID."""
+    from companion.messages import Received
+    from companion.pipeline import FeaturePipeline, concat
+    from companion.profile import load_profile
+    from companion.sim import simulate
+
+    base = load_profile(_default_base())
+    air = load_profile(Path(_default_base()).with_name(args.airframe + ".yaml"))
+    print(f"handover-companion demo: {air.name} hovering, a person pulls the payload down once.")
+    r = simulate(air, "sdp", args.seed, duration_s=12.0)
+    it = r.interactions[0]
+    print(f"  simulator: {len(r.messages)} MAVLink messages in {r.duration_s:g} s "
+          f"(ATTITUDE, LOCAL_POSITION_NED, HIGHRES_IMU, SERVO_OUTPUT_RAW, ...); the pull lasts "
+          f"{it.t_end - it.t_start:.2f} s from t = {it.t_start:.2f} s")
+    pipe = FeaturePipeline(air, base)
+    fb = concat(pipe.run(Received(1, 1, m) for _, m in r.messages))
+    t = (fb.time_us - r.boot_offset_us) / 1e6
+    if pipe.hover.declared_at_us is not None:
+        print(f"  hover declared at t = {(pipe.hover.declared_at_us - r.boot_offset_us) / 1e6:.2f} s")
+    inside = (t >= it.t_start) & (t <= it.t_end + 1.0)
+    rb = simulate(base, "sdp", args.seed, duration_s=12.0)  # the same person on the base
+    fbb = concat(FeaturePipeline(base, base).run(Received(1, 1, m) for _, m in rb.messages))
+    tb = (fbb.time_us - rb.boot_offset_us) / 1e6
+    inside_b = (tb >= it.t_start) & (tb <= it.t_end + 1.0)
+    print(f"  {'feature':<8} {air.name + ' (measured)':>22} {'in the TID':>12} "
+          f"{'same pull on ' + base.name:>26}")
+    for name, unit in (("e_z", "m"), ("acc_norm", "m/s²"), ("tilt", "rad")):
+        phys, tid = fb.physical[name], fb.tid[name]
+        print(f"  {name:<8} {np.nanmax(phys[inside]):17.3f} {unit:<4} {np.nanmax(tid[inside]):7.3f} "
+              f"{unit:<4} {np.nanmax(fbb.physical[name][inside_b]):21.3f} {unit}")
+    print("  detection, hold and release: not yet (the detectors and the service are the next "
+          "issues); `companion tid apply` and `companion sim` work today.")
     return 0
 
 
@@ -149,6 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
     register_sim(sub)
 
     p = sub.add_parser("demo", help="run the service against the built-in simulated autopilot")
+    p.add_argument("--airframe", default="f550-hexa", help="shipped airframe name (default %(default)s)")
+    p.add_argument("--seed", type=int, default=3)
     p.set_defaults(func=_cmd_demo)
     return parser
 

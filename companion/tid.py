@@ -15,6 +15,8 @@ Variants (all biproper rational functions N(s)/D(s)):
 ``eq15``  eq. (14) truncated to its s⁰, s¹, s² terms: the paper's second-order transform (15).
 ``eq17``  truncated to s⁰, s¹: the paper's first-order transform (17), its choice for tilt.
 ``full``  beyond the paper: drag T_1 and delay τ kept, e^{−τs} as a Padé approximant.
+``none``  the identity: the feature is used as measured (where the measurement in docs/tid.md
+          shows that no loop ratio predicts it better).
 
 Since H is linear and time invariant, the same H maps the velocity and the acceleration of the
 error, so one H per loop serves a position-like feature (e_z, tilt), its rate and its
@@ -51,7 +53,7 @@ from companion.errors import ProfileError
 from companion.loopmodel import Poly, impedance
 from companion.profile import Loop, Profile
 
-Variant = Literal["eq14", "eq15", "eq17", "full"]
+Variant = Literal["eq14", "eq15", "eq17", "full", "none"]
 VARIANTS: tuple[Variant, ...] = get_args(Variant)
 LoopName = Literal["altitude", "tilt", "yaw"]
 
@@ -93,6 +95,8 @@ def loop_ratio(air: Loop, base: Loop, variant: Variant, *, pade_order: int = 2) 
     """H(s) = E_base / E_air for one loop: see the module docstring."""
     if variant not in VARIANTS:
         raise ValueError(f"unknown TID variant {variant!r}; expected one of {VARIANTS}")
+    if variant == "none":
+        return TransferFunction(num=np.array([1.0]), den=np.array([1.0]))
     full = variant == "full"
 
     def imp(loop: Loop) -> tuple[Poly, Poly]:
@@ -105,7 +109,7 @@ def loop_ratio(air: Loop, base: Loop, variant: Variant, *, pade_order: int = 2) 
     z_b, d_b = imp(base)
     num = np.polymul(z_a, d_b)
     den = np.polymul(d_a, z_b)
-    keep = {"eq14": None, "full": None, "eq15": 3, "eq17": 2}[variant]
+    keep = {"eq14": None, "full": None, "eq15": 3, "eq17": 2, "none": None}[variant]
     if keep is not None:  # truncate to the lowest powers of s
         num, den = num[-keep:], den[-keep:]
     scale = den[0]
@@ -284,7 +288,7 @@ class TidTransform:
         air: Loop = getattr(self.airframe.loops, spec.loop)
         base: Loop = getattr(self.base.loops, spec.loop)
         h = loop_ratio(air, base, variant, pade_order=self.pade_order)
-        if spec.controller:
+        if spec.controller and variant != "none":
             c = controller_ratio(air, base)
             h = TransferFunction(np.asarray(np.polymul(h.num, c.num), dtype=np.float64),
                                  np.asarray(np.polymul(h.den, c.den), dtype=np.float64))

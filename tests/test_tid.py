@@ -153,3 +153,25 @@ def test_fourth_order_maps_hexa_e_z_onto_base_for_the_same_force_analytic() -> N
     # and without the transform the two airframes differ grossly
     raw = np.sqrt(np.mean((hexa[:, 0] - base[:, 0]) ** 2)) / np.sqrt(np.mean(base[:, 0] ** 2))
     assert raw > 0.3
+
+
+def test_fourth_order_maps_simulated_hexa_e_z_onto_simulated_base() -> None:
+    """The simulator in eq. (14)'s model: the same force on both airframes, e_z within 1 %."""
+    from companion.sim import simulate
+
+    def pull(t: np.ndarray) -> np.ndarray:  # a person pulling down with 5 N for 0.9 s
+        return -5.0 * np.where((t > 3) & (t < 3.9), np.sin(np.pi * (t - 3) / 0.9) ** 2, 0.0)
+
+    runs = {p.name: simulate(p, "hover", 1, duration_s=12.0, linear=True, force_z=pull)
+            for p in (BASE, HEXA)}
+    base, hexa = runs[BASE.name].truth, runs[HEXA.name].truth
+    # e_z = z_ref − z (up); its rate and acceleration from the NED velocity and acceleration
+    x = np.column_stack([hexa.e_z, hexa.vel_ned[:, 2], hexa.acc_ned[:, 2]])
+    h = loop_ratio(HEXA.loops.altitude, BASE.loops.altitude, "eq14")
+    y = realise(h, 3, 1000.0).run(x)
+    ref = base.e_z
+    assert np.max(ref) > 0.1  # a real pull: 10 cm or more on the base
+    rms = np.sqrt(np.mean((y - ref) ** 2)) / np.sqrt(np.mean(ref**2))
+    assert rms < 0.01
+    raw = np.sqrt(np.mean((hexa.e_z - ref) ** 2)) / np.sqrt(np.mean(ref**2))
+    assert raw > 0.3  # without the transform the airframes are far apart

@@ -113,6 +113,9 @@ class Contact:
     hand_yaw_rate: Array  # (k1 − k0,)
     grip: Array  # (k1 − k0,)
     pull_only: bool = False  # the hand can pull the payload down but not push it up
+    # the "force" human model: the arm's force (NED) and yaw torque prescribed, no feedback
+    force_ned: Array | None = None  # (k1 − k0, 3)
+    torque_yaw: Array | None = None  # (k1 − k0,)
 
 
 @dataclass(frozen=True, slots=True)
@@ -362,6 +365,12 @@ def simulate_vehicle(
          c.hand_yaw.tolist(), c.hand_yaw_rate.tolist(), c.grip.tolist())
         for c in forcing.contacts
     ]
+    prescribed = [
+        None if c.force_ned is None else
+        (*(c.force_ned[:, i].tolist() for i in range(3)),
+         (c.torque_yaw if c.torque_yaw is not None else np.zeros(c.k1 - c.k0)).tolist())
+        for c in forcing.contacts
+    ]
 
     kp, kd, ki = cfg.position_kp, cfg.position_kd, cfg.position_ki
     i_lim = cfg.position_i_limit
@@ -477,17 +486,24 @@ def simulate_vehicle(
                 grab = (qn, qe, qd, psi)
             j_h = k - k0
             gr = grip[j_h]
-            hn = gr * (kh * (grab[0] + xn[j_h] - qn) + bh * (wvn[j_h] - vn))
-            he = gr * (kh * (grab[1] + xe[j_h] - qe) + bh * (wve[j_h] - ve))
-            hd = gr * (kh * (grab[2] + xd[j_h] - qd) + bh * (wvd[j_h] + vz))
-            if pull_only and hd < 0.0:
-                hd = 0.0
+            pres = prescribed[ci]
+            if pres is not None:  # the same force as on the base: no arm feedback
+                hn, he, hd = pres[0][j_h], pres[1][j_h], pres[2][j_h]
+            else:
+                hn = gr * (kh * (grab[0] + xn[j_h] - qn) + bh * (wvn[j_h] - vn))
+                he = gr * (kh * (grab[1] + xe[j_h] - qe) + bh * (wve[j_h] - ve))
+                hd = gr * (kh * (grab[2] + xd[j_h] - qd) + bh * (wvd[j_h] + vz))
+                if pull_only and hd < 0.0:
+                    hd = 0.0
             # torque of the hand force at the payload point: r × F with r = (0, 0, d) FRD
             fbx = cp * hn + sp * he
             fby = -sp * hn + cp * he
             txk += -d_pay * fby
             tyk += d_pay * fbx
-            tzk += gr * (kpsi * (grab[3] + hyaw[j_h] - psi) + bpsi * (hyr[j_h] - r_y))
+            if pres is not None:
+                tzk += pres[3][j_h]
+            else:
+                tzk += gr * (kpsi * (grab[3] + hyaw[j_h] - psi) + bpsi * (hyr[j_h] - r_y))
             fnk += hn
             fek += he
             fdk += hd

@@ -18,9 +18,18 @@ Each :class:`Person` is drawn from a seeded generator: arm stiffness and damping
 gaps, a small sideways part of the pull, and a force scale within ±8 % (paper §3: peak forces
 within 10 % between people). The pull depth of the hand is chosen so that the peak pull force
 on the **base** airframe is the nominal force times that scale; the yaw amplitude so that the
-base's yaw swing is the person's target swing. The hand profile is then kept, unchanged, on
-whatever airframe is simulated (the paper's assumption that the human profile does not depend
-on the airframe): on a stiffer airframe the same hand gives a larger force.
+base's yaw swing is the person's target swing.
+
+Two models of how the person behaves on another airframe (``PeopleConfig.model``):
+
+* ``"force"`` (default) — the paper's assumption (§3, eq. 12): the person's *force* profile
+  does not depend on the airframe. The force and twist torque the person's arm produces on the
+  base (computed with the base's loops, as for the calibration) are applied unchanged, at the
+  payload point, to whatever airframe is simulated. On the base itself this is the arm's force
+  on a hovering base, without the hover's small motions fed back.
+* ``"hand"`` — the person's *hand motion* does not depend on the airframe: the spring–damper
+  arm stays in the loop, so a stiffer airframe feels a larger force. A stress test of the TID,
+  whose derivation assumes equal forces.
 """
 
 from __future__ import annotations
@@ -67,8 +76,11 @@ class PeopleConfig:
     ``pull_force_n``: nominal peak pull force on the base (N); with the drawn people (pulls of
     0.5–1.2 s) it gives base e_z excursions of 0.1–0.4 m (see docs/simulator.md).
     ``stiffness_n_m``/``damping_n_s_m``: the range of arm stiffness K_2 and damping b_2.
+    ``model``: ``"force"`` (the same force on every airframe) or ``"hand"`` (the same hand
+    motion), see the module docstring.
     """
 
+    model: Literal["force", "hand"] = "force"
     pull_force_n: float = 7.0
     stiffness_n_m: tuple[float, float] = (20.0, 60.0)
     damping_n_s_m: tuple[float, float] = (2.0, 6.0)
@@ -122,6 +134,9 @@ class HandProfile:
     hand_yaw: Array
     hand_yaw_rate: Array
     grip: Array
+    force_ned: Array  # (m, 3) the arm's force on the base (N, NED): used by the "force" model
+    torque_yaw: Array  # (m,) the arm's yaw torque on the base (N·m)
+    model: Literal["force", "hand"] = "force"
 
     def contact(self, k0: int) -> Contact:
         """The arm as a :class:`Contact` starting at sample ``k0``."""
@@ -133,6 +148,8 @@ class HandProfile:
             yaw_stiffness=yaw_k, yaw_damping=yaw_b, hand_ned=self.hand_ned,
             hand_vel_ned=self.hand_vel_ned, hand_yaw=self.hand_yaw,
             hand_yaw_rate=self.hand_yaw_rate, grip=self.grip, pull_only=self.kind != "syt",
+            force_ned=self.force_ned if self.model == "force" else None,
+            torque_yaw=self.torque_yaw if self.model == "force" else None,
         )
 
 
@@ -200,10 +217,17 @@ def hand_profile(person: Person, kind: InteractionKind, rate_hz: float,
     hand = np.stack([lat * side_n * s, lat * side_e * s, depth * s], axis=1)
     vel = np.stack([lat * side_n * ds, lat * side_e * ds, depth * ds], axis=1)
     zeros = np.zeros_like(t)
+    grip = _grip(t, duration)
+    # the force on the base: up-positive on the loop, along the (slightly slanted) pull line
+    down_n = -_arm_on_loop(cfg.base_altitude, rate_hz, -depth * s, -depth * ds, grip,
+                           person.stiffness, person.damping, pull_only=True)
+    force = np.stack([person.lateral * side_n * down_n, person.lateral * side_e * down_n, down_n],
+                     axis=1)
     return HandProfile(
         kind=kind, person=person, duration_s=duration, depth_m=depth, yaw_amplitude_rad=0.0,
         pulls=tuple((a, b) for a, b, _ in pulls), hand_ned=hand, hand_vel_ned=vel,
-        hand_yaw=zeros, hand_yaw_rate=zeros.copy(), grip=_grip(t, duration),
+        hand_yaw=zeros, hand_yaw_rate=zeros.copy(), grip=grip, force_ned=force,
+        torque_yaw=zeros.copy(), model=cfg.model,
     )
 
 
@@ -232,11 +256,20 @@ def _twist(person: Person, rate_hz: float, cfg: PeopleConfig) -> HandProfile:
     wn, we = wobble * math.cos(person.twist_wobble_azimuth), wobble * math.sin(person.twist_wobble_azimuth)
     hand = np.stack([wn * w, we * w, -lift * x], axis=1)
     vel = np.stack([wn * dw / turn_s, we * dw / turn_s, -lift * dx], axis=1)
+    hand_yaw, hand_yaw_rate = sign * amplitude * x, sign * amplitude * dx
+    # the force and torque on the base: the lift through the altitude loop, the wobble against
+    # a drone that barely follows it sideways, the twist through the yaw loop
+    up = _arm_on_loop(cfg.base_altitude, rate_hz, lift * x, lift * dx, grip,
+                      person.stiffness, person.damping)
+    force = np.stack([grip * person.stiffness * hand[:, 0], grip * person.stiffness * hand[:, 1],
+                      -up], axis=1)
+    torque = _arm_on_loop(cfg.base_yaw, rate_hz, hand_yaw, hand_yaw_rate, grip,
+                          person.yaw_stiffness, person.yaw_damping)
     return HandProfile(
         kind="syt", person=person, duration_s=duration, depth_m=0.0,
         yaw_amplitude_rad=sign * amplitude, pulls=((settle, settle + turn_s),), hand_ned=hand,
-        hand_vel_ned=vel, hand_yaw=sign * amplitude * x, hand_yaw_rate=sign * amplitude * dx,
-        grip=grip,
+        hand_vel_ned=vel, hand_yaw=hand_yaw, hand_yaw_rate=hand_yaw_rate, grip=grip,
+        force_ned=force, torque_yaw=torque, model=cfg.model,
     )
 
 
