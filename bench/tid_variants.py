@@ -31,10 +31,12 @@ ROOT = Path(__file__).resolve().parent.parent
 CLEAN = SensorConfig(acc_noise=(0.0, 0.0, 0.0), acc_bias=0.0, vib=(0.0, 0.0, 0.0), gyro_noise=0.0,
                      gyro_bias=0.0, gyro_vib=0.0, attitude_noise=0.0, rate_noise=0.0,
                      position_noise_m=0.0, velocity_noise_m_s=0.0, control_noise=(0.0,) * 4)
+# the scenario whose detector uses each feature: the default is chosen there
 SCENARIO_FEATURES = {
     "sdp": ("e_z", "acc_norm", "tilt"),
     "syt": ("yaw", "roll", "pitch", "xacc", "yacc", "zacc", "yaw_out"),
 }
+ALL_FEATURES = tuple(n for names in SCENARIO_FEATURES.values() for n in names)
 
 
 def run(profile: Profile, base: Profile, result_messages: list[tuple[int, object]],
@@ -74,8 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     sensors = CLEAN if args.clean else None
     people = PeopleConfig(model=args.human)
     started = time.perf_counter()
-    errors: dict[tuple[str, str], list[float]] = {}
-    for scenario, names in SCENARIO_FEATURES.items():
+    errors: dict[tuple[str, str, str], list[float]] = {}
+    for scenario in SCENARIO_FEATURES:
         for seed in range(args.first_seed, args.first_seed + args.seeds):
             rb = simulate(base, scenario, seed, sensors=sensors, people=people)
             ra = simulate(air, scenario, seed, sensors=sensors, people=people)
@@ -87,8 +89,8 @@ def main(argv: list[str] | None = None) -> int:
             for v in (None, *(x for x in VARIANTS if x != "none")):
                 got = run(air, base, ra.messages, v)
                 got = FeatureBatch(got.time_us + shift, got.physical, got.tid, got.segment_start)
-                for name in names:
-                    key = (name, "none" if v is None else v)
+                for name in ALL_FEATURES:
+                    key = (scenario, name, "none" if v is None else v)
                     errors.setdefault(key, []).append(
                         window_error(ref, got, name, t0, t1, use_tid=v is not None))
     cols = ("none", *(x for x in VARIANTS if x != "none"))
@@ -96,13 +98,16 @@ def main(argv: list[str] | None = None) -> int:
           f"{'clean' if args.clean else 'noisy'} sensors, human model '{args.human}'"
           f" ({time.perf_counter() - started:.0f} s)")
     print("relative RMS error over the interaction window, median over seeds (lower is better)\n")
-    print(f"| feature | {' | '.join(cols)} | best |")
-    print("|---|" + "---|" * (len(cols) + 1))
-    for names in SCENARIO_FEATURES.values():
-        for name in names:
-            med = [float(np.nanmedian(errors[(name, c)])) for c in cols]
+    for scenario, used in SCENARIO_FEATURES.items():
+        print(f"{scenario}: features of the {scenario.upper()} detector first, the others for reference")
+        print(f"| feature | {' | '.join(cols)} | best |")
+        print("|---|" + "---|" * (len(cols) + 1))
+        for name in (*used, *(n for n in ALL_FEATURES if n not in used)):
+            med = [float(np.nanmedian(errors[(scenario, name, c)])) for c in cols]
             best = cols[int(np.nanargmin(med))]
-            print(f"| {name} | " + " | ".join(f"{m:.3f}" for m in med) + f" | {best} |")
+            mark = "**" if name in used else ""
+            print(f"| {mark}{name}{mark} | " + " | ".join(f"{m:.3f}" for m in med) + f" | {best} |")
+        print()
     if args.plot:
         plot(air, base, args.plot, sensors, people)
     return 0

@@ -156,18 +156,20 @@ FEATURES: dict[str, FeatureSpec] = {
     "yaw_out": FeatureSpec("yaw", ("yaw_out",), controller=True),
 }
 
-# Chosen per feature by the measurement in docs/tid.md (`python bench/tid_variants.py`).
+# Chosen per feature by the measurement in docs/tid.md (`python bench/tid_variants.py`): the
+# full loop model where a loop ratio predicts the feature (altitude and yaw responses), none
+# where the feature is set by the position hold, which no profile identifies (tilt, horizontal).
 DEFAULT_VARIANTS: dict[str, Variant] = {
-    "e_z": "eq15",
-    "acc_norm": "eq15",
-    "tilt": "eq17",
-    "roll": "eq17",
-    "pitch": "eq17",
-    "yaw": "eq15",
-    "xacc": "eq17",
-    "yacc": "eq17",
-    "zacc": "eq15",
-    "yaw_out": "eq15",
+    "e_z": "full",
+    "acc_norm": "full",
+    "tilt": "none",
+    "roll": "none",
+    "pitch": "none",
+    "yaw": "full",
+    "xacc": "none",
+    "yacc": "none",
+    "zacc": "full",
+    "yaw_out": "full",
 }
 
 
