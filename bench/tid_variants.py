@@ -40,9 +40,14 @@ ALL_FEATURES = tuple(n for names in SCENARIO_FEATURES.values() for n in names)
 
 
 def run(profile: Profile, base: Profile, result_messages: list[tuple[int, object]],
-        variant: str | None) -> FeatureBatch:
+        variant: str | None, measured: bool = False) -> FeatureBatch:
     variants = {} if variant is None else dict.fromkeys(FEATURES, variant)
     pipe = FeaturePipeline(profile, base, 1000.0, variants)  # type: ignore[arg-type]
+    if measured:  # the numerator realised from the measured derivatives
+        from companion.tid import TidTransform
+
+        pipe.transform = TidTransform(profile, base, 1000.0, pipe.transform.variants,
+                                      measured_derivatives=dict.fromkeys(FEATURES, True))
     return concat(pipe.run(Received(1, 1, m) for _, m in result_messages))  # type: ignore[arg-type]
 
 
@@ -68,6 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--first-seed", type=int, default=10_000)
     ap.add_argument("--clean", action="store_true", help="noise-free sensors (dynamics only)")
     ap.add_argument("--plot", help="PNG: features of one SDP before/after the transform vs base")
+    ap.add_argument("--measured", action="store_true",
+                    help="realise the numerators from the measured derivatives (velocity, acceleration)")
     ap.add_argument("--human", choices=("force", "hand"), default="force",
                     help="people: the same force on every airframe (the paper's assumption) or "
                          "the same hand motion")
@@ -87,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
             t1 = rb.boot_offset_us + (it.t_end + 1.5) * 1e6
             shift = rb.boot_offset_us - ra.boot_offset_us
             for v in (None, *(x for x in VARIANTS if x != "none")):
-                got = run(air, base, ra.messages, v)
+                got = run(air, base, ra.messages, v, args.measured)
                 got = FeatureBatch(got.time_us + shift, got.physical, got.tid, got.segment_start)
                 for name in ALL_FEATURES:
                     key = (scenario, name, "none" if v is None else v)
@@ -95,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
                         window_error(ref, got, name, t0, t1, use_tid=v is not None))
     cols = ("none", *(x for x in VARIANTS if x != "none"))
     print(f"TID variants, {air.name} -> {base.name}, {args.seeds} seeds per scenario, "
-          f"{'clean' if args.clean else 'noisy'} sensors, human model '{args.human}'"
+          f"{'clean' if args.clean else 'noisy'} sensors, human model '{args.human}', numerators "
+          f"{'from measured derivatives' if args.measured else 'filtering the feature alone'}"
           f" ({time.perf_counter() - started:.0f} s)")
     print("relative RMS error over the interaction window, median over seeds (lower is better)\n")
     for scenario, used in SCENARIO_FEATURES.items():

@@ -8,6 +8,8 @@
     │                              give an unstable transform
     ├── ModelError(path, reason)   a detector model folder is missing, corrupt or mismatched
     ├── TlogError(path, reason)    a telemetry log cannot be read or written
+    ├── DatasetError(path, reason) a training dataset folder or file is missing, malformed or
+    │                              of another format version
     ├── ScenarioError(reason)      a simulator scenario name or option is not understood
     └── LinkError                  something went wrong on the MAVLink link
         ├── LinkLost               the autopilot stopped talking
@@ -47,6 +49,15 @@ class ModelError(CompanionError):
 
 class TlogError(CompanionError):
     """Raised when a telemetry log cannot be read or written."""
+
+    def __init__(self, path: str | Path, reason: str) -> None:
+        self.path = str(path)
+        self.reason = reason
+        super().__init__(f"{self.path}: {reason}")
+
+
+class DatasetError(CompanionError):
+    """Raised when a dataset folder or file is missing, malformed or of another version."""
 
     def __init__(self, path: str | Path, reason: str) -> None:
         self.path = str(path)

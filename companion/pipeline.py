@@ -112,8 +112,8 @@ class FeaturePipeline:
     def _process(self, batch: AlignedBatch, refs: features.References) -> FeatureBatch:
         phys = features.compute(batch, refs, self.airframe.motors)
         tid: dict[str, Array] = {}
-        for name, spec in FEATURES.items():
-            x = np.column_stack([phys[k] for k in spec.inputs])
+        for name in FEATURES:
+            x = np.column_stack([phys[k] for k in self.transform.inputs(name)])
             y = np.full(len(batch), np.nan)
             finite = np.all(np.isfinite(x), axis=1)
             # contiguous finite runs; a run that starts after NaNs restarts the filter

@@ -172,6 +172,12 @@ DEFAULT_VARIANTS: dict[str, Variant] = {
     "yaw_out": "full",
 }
 
+# Realise the numerator from measured derivatives (True) or filter the feature alone (False),
+# also chosen by the measurement in docs/tid.md: with calibrated sensor noise, the accelerometer's
+# bias and vibration cost more than the 50–120 Hz position's interpolation corners.
+DEFAULT_MEASURED_DERIVATIVES: dict[str, bool] = dict.fromkeys(
+    ("e_z", "acc_norm", "tilt", "roll", "pitch", "yaw", "xacc", "yacc", "zacc", "yaw_out"), False)
+
 
 class FeatureFilter:
     """y = Σ_j H_j(z) x_j: one feature's discretised TID transform, streaming or array.
@@ -266,8 +272,15 @@ class TidTransform:
     rate_hz: float = 1000.0
     variants: Mapping[str, Variant] = field(default_factory=dict)
     pade_order: int = 2
+    measured_derivatives: Mapping[str, bool] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        measured = dict(DEFAULT_MEASURED_DERIVATIVES)
+        for k, m in self.measured_derivatives.items():
+            if k not in FEATURES:
+                raise ValueError(f"unknown feature {k!r}; expected one of {sorted(FEATURES)}")
+            measured[k] = bool(m)
+        self.measured_derivatives = measured
         chosen = dict(DEFAULT_VARIANTS)
         for k, v in self.variants.items():
             if k not in FEATURES:
@@ -278,10 +291,10 @@ class TidTransform:
         self.variants = chosen
         self.ratios: dict[str, TransferFunction] = {}
         self.filters: dict[str, FeatureFilter] = {}
-        for name, spec in FEATURES.items():
+        for name in FEATURES:
             h = self.ratio(name)
             self.ratios[name] = h
-            self.filters[name] = realise(h, len(spec.inputs), self.rate_hz)
+            self.filters[name] = realise(h, len(self.inputs(name)), self.rate_hz)
 
     def ratio(self, feature: str) -> TransferFunction:
         """The continuous transfer function applied to ``feature``, stability checked."""
@@ -303,6 +316,11 @@ class TidTransform:
                 f"stable in the {variant} model",
             )
         return h
+
+    def inputs(self, feature: str) -> tuple[str, ...]:
+        """The physical signals the feature's filter takes: itself, then measured derivatives."""
+        spec = FEATURES[feature]
+        return spec.inputs if self.measured_derivatives[feature] else spec.inputs[:1]
 
     @property
     def is_identity(self) -> bool:

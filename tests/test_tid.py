@@ -93,8 +93,9 @@ def test_full_variant_approaches_delay_model_as_pade_order_grows() -> None:
 
 
 def test_streaming_equals_array_form() -> None:
-    t1 = TidTransform(HEXA, BASE)
-    t2 = TidTransform(HEXA, BASE)
+    every = dict.fromkeys(FEATURES, True)  # the multi-input realisations too
+    t1 = TidTransform(HEXA, BASE, measured_derivatives=every)
+    t2 = TidTransform(HEXA, BASE, measured_derivatives=every)
     for name, spec in FEATURES.items():
         x = _inputs(1500, len(spec.inputs), seed=3)
         if spec.offset:
@@ -105,7 +106,7 @@ def test_streaming_equals_array_form() -> None:
 
 
 def test_steady_state_reset_starts_without_transient() -> None:
-    t = TidTransform(HEXA, BASE)
+    t = TidTransform(HEXA, BASE, measured_derivatives={"e_z": True})
     t.reset({"e_z": [0.1, 0.0, 0.0], "zacc": [-9.5]})
     y = t.run("e_z", np.tile([0.1, 0.0, 0.0], (200, 1)))
     dc = t.ratios["e_z"].dc_gain

@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.errors import CompanionError
+from companion.errors import DatasetError
 from companion.messages import Message
 from companion.profile import Profile
 from companion.sim.scenarios import SimResult, parse_scenario, simulate
@@ -72,15 +72,6 @@ __all__ = [
 
 FORMAT = "companion-sim-dataset"
 FORMAT_VERSION = 1
-
-
-class DatasetError(CompanionError):
-    """Raised when a dataset folder or file is missing, malformed or of another version."""
-
-    def __init__(self, path: str | Path, reason: str) -> None:
-        self.path = str(path)
-        self.reason = reason
-        super().__init__(f"{self.path}: {reason}")
 
 
 @dataclass(frozen=True, slots=True)
