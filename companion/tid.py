@@ -158,7 +158,8 @@ FEATURES: dict[str, FeatureSpec] = {
 
 # Chosen per feature by the measurement in docs/tid.md (`python bench/tid_variants.py`): the
 # full loop model where a loop ratio predicts the feature (altitude and yaw responses), none
-# where the feature is set by the position hold, which no profile identifies (tilt, horizontal).
+# where the feature is set by the position hold, which no profile identifies (tilt, horizontal),
+# or where the interaction hardly moves it and any gain only scales sensor noise (zacc in SYT).
 DEFAULT_VARIANTS: dict[str, Variant] = {
     "e_z": "full",
     "acc_norm": "full",
@@ -168,7 +169,7 @@ DEFAULT_VARIANTS: dict[str, Variant] = {
     "yaw": "full",
     "xacc": "none",
     "yacc": "none",
-    "zacc": "full",
+    "zacc": "none",
     "yaw_out": "full",
 }
 
