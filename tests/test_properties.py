@@ -55,7 +55,7 @@ def test_aligner_never_crashes_and_emits_only_finite_increasing_ticks(
 def test_a_non_finite_input_shows_in_the_output_and_never_silently_vanishes(
     feature: str, where: int, n: int
 ) -> None:
-    k = len(FEATURES[feature].inputs)
+    k = len(TRANSFORM.inputs(feature))
     x = np.zeros((100 + n, k))
     x[where, 0] = np.nan
     f = TRANSFORM.filters[feature]
