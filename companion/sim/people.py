@@ -62,7 +62,7 @@ __all__ = [
 # equal): people are calibrated on it whichever airframe is simulated.
 BASE_ALTITUDE = Loop(K_c=75.0, K_d=13.0, K_eq=0.1415, T_p=0.0224, T_1=0.2776, tau=0.0656,
                      inertia=1.0, assumed=False)
-BASE_YAW = Loop(K_c=2.0, K_d=0.2, K_eq=20.0, T_p=0.0224, T_1=0.1, tau=0.015, inertia=0.0148,
+BASE_YAW = Loop(K_c=1.32, K_d=0.98, K_eq=20.0, T_p=0.0224, T_1=1.7, tau=0.015, inertia=0.0148,
                 assumed=True)
 
 _CAL_RATE_HZ = 1000.0  # calibration rate: a person does not depend on the simulation rate
