@@ -176,3 +176,27 @@ def test_fourth_order_maps_simulated_hexa_e_z_onto_simulated_base() -> None:
     assert rms < 0.01
     raw = np.sqrt(np.mean((hexa.e_z - ref) ** 2)) / np.sqrt(np.mean(ref**2))
     assert raw > 0.3  # without the transform the airframes are far apart
+
+
+def test_product_path_maps_a_hexa_pull_onto_the_base_better_than_no_transform() -> None:
+    """Simulated MAVLink → aligner → features → default TID: the same person's pull on the
+    hexarotor lands on the base's e_z; untransformed it is far off (docs/tid.md, the bench)."""
+    from companion.messages import Received
+    from companion.pipeline import FeaturePipeline, concat
+    from companion.sim import simulate
+
+    ratios = []
+    for seed in (20_001, 20_002):
+        rb, ra = simulate(BASE, "sdp", seed, duration_s=10.0), simulate(HEXA, "sdp", seed, duration_s=10.0)
+        ref = concat(FeaturePipeline(BASE, BASE).run(Received(1, 1, m) for _, m in rb.messages))
+        got = concat(FeaturePipeline(HEXA, BASE).run(Received(1, 1, m) for _, m in ra.messages))
+        it = rb.interactions[0]
+        t_ref = (ref.time_us - rb.boot_offset_us) / 1e6
+        t_got = (got.time_us - ra.boot_offset_us) / 1e6
+        common, i, j = np.intersect1d(np.round(t_ref, 4), np.round(t_got, 4), return_indices=True)
+        w = (common > it.t_start - 0.5) & (common < it.t_end + 1.5)
+        base_ez = ref.physical["e_z"][i][w]
+        tid_err = np.sqrt(np.mean((got.tid["e_z"][j][w] - base_ez) ** 2))
+        raw_err = np.sqrt(np.mean((got.physical["e_z"][j][w] - base_ez) ** 2))
+        ratios.append(tid_err / raw_err)
+    assert max(ratios) < 0.3, ratios
