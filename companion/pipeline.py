@@ -77,6 +77,7 @@ class FeaturePipeline:
         self.transform = TidTransform(self.airframe, self.base, self.rate_hz, self.variants)
         self.hover = HoverLatch(self.airframe.safety, self.airframe.motors, self.rate_hz)
         self._armed: dict[str, bool] = dict.fromkeys(FEATURES, False)
+        self._reboots_seen = 0
 
     def push(self, rx: Received) -> None:
         if self.binding.accepts(rx):
@@ -87,7 +88,10 @@ class FeaturePipeline:
         for batch in self.aligner.pull():
             if batch.segment_start:
                 self._armed = dict.fromkeys(FEATURES, False)
-                if self.aligner.stats.reboots:
+                if self.aligner.stats.reboots != self._reboots_seen:
+                    # a rebooted autopilot: its position and references start again; a gap
+                    # alone keeps the latched hover references
+                    self._reboots_seen = self.aligner.stats.reboots
                     self.hover.reset()
             if not self.hover.hovering:
                 before = self.hover.refs

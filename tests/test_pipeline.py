@@ -1,0 +1,57 @@
+"""The feature pipeline over a link's worth of messages: binding, hover latch, gaps, reboots."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from companion.messages import Attitude, Heartbeat, HighresImu, LocalPositionNed, Received
+from companion.pipeline import FeaturePipeline, concat
+from companion.profile import load_profile
+
+BASE = load_profile(Path(__file__).resolve().parent.parent / "airframes" / "qdrone-base.yaml")
+
+
+def hover(t0: float, t1: float, z: float = -1.5, sysid: int = 1) -> list[Received]:
+    out = []
+    for k in range(round(t0 * 250), round(t1 * 250)):
+        t = k / 250
+        out.append(Received(sysid, 1, Attitude(round(t * 1000), 0.0, 0.0, 0.2, 0.0, 0.0, 0.0)))
+        out.append(Received(sysid, 1, HighresImu(round(t * 1e6), 0.0, 0.0, -9.80665, 0, 0, 0)))
+        if k % 5 == 0:
+            out.append(Received(sysid, 1, LocalPositionNed(round(t * 1000), 0.0, 0.0, z, 0, 0, 0)))
+    return out
+
+
+def run(records: list[Received]) -> tuple[FeaturePipeline, np.ndarray, np.ndarray]:
+    p = FeaturePipeline(BASE, BASE)
+    fb = concat(p.run(records))
+    return p, fb.time_us / 1e6, fb.physical["e_z"]
+
+
+def test_hover_latch_survives_a_gap_but_not_a_reboot() -> None:
+    hb = [Received(1, 1, Heartbeat(2, 12, 129, 0, 4))]
+    # a gap, a reboot, then another gap on the new clock
+    recs = hb + hover(10, 14) + hover(14.5, 17) + hover(1.0, 5.0, z=-3.0) + hover(5.5, 7.0, z=-3.0)
+    p, t, ez = run(recs)
+    assert p.aligner.stats.gaps >= 2 and p.aligner.stats.reboots == 1
+    before_gap = (t > 12.1) & (t < 14)
+    after_gap = (t > 14.5) & (t < 17)
+    assert np.all(np.isfinite(ez[before_gap])) and np.allclose(ez[before_gap], 0.0)
+    assert np.all(np.isfinite(ez[after_gap]))  # the latched reference is kept across a gap
+    rebooted = t < 5.0
+    assert np.all(np.isfinite(ez[(t > 5.5) & (t < 7.0)]))  # a gap after the reboot keeps it too
+    # after the reboot the old reference (−1.5 m) must not be used against the new −3 m hover
+    assert np.all(np.isnan(ez[rebooted & (t < 2.9)]))
+    assert np.allclose(ez[rebooted & (t > 3.1)], 0.0)
+
+
+def test_only_the_bound_autopilot_is_used() -> None:
+    hb = [Received(255, 190, Heartbeat(6, 8, 0, 0, 4)), Received(1, 1, Heartbeat(2, 12, 129, 0, 4))]
+    spoof = hover(10, 14, z=-9.0, sysid=7)
+    recs = hb + [r for pair in zip(hover(10, 14), spoof, strict=False) for r in pair]
+    p, _, ez = run(recs)
+    assert p.binding.system_id == 1 and p.binding.ignored == len(spoof)
+    assert np.nanmax(np.abs(ez)) < 1e-9 and math.isclose(p.hover.refs.z_ned, -1.5)
