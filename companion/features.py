@@ -105,11 +105,15 @@ class HoverLatch:
         self.declared_at_us: float | None = None
 
     def reset(self) -> None:
+        self.restart_window()
+        self.refs = References()
+        self.declared_at_us = None
+
+    def restart_window(self) -> None:
+        """Forget the samples counted so far (after a gap: the settle time must be continuous)."""
         self._z.clear()
         self._yaw.clear()
         self._out.clear()
-        self.refs = References()
-        self.declared_at_us = None
 
     @property
     def hovering(self) -> bool:
@@ -139,7 +143,8 @@ class HoverLatch:
                 self.refs = References(
                     z_ned=float(np.mean(self._z)),
                     yaw=float(wrap_pi(np.mean(yaws))),
-                    yaw_out=float(np.mean(out)) if np.all(np.isfinite(out)) else 0.0,
+                    # no servo stream, or a stale one: yaw_out stays unknown (NaN), never absolute
+                    yaw_out=float(np.mean(out)) if np.all(np.isfinite(out)) else math.nan,
                 )
                 self.declared_at_us = float(batch.time_us[i])
                 return i

@@ -178,6 +178,8 @@ def _from_pymavlink(msg: Any) -> Message | None:
     """Our dataclass for a decoded pymavlink message, or None for a message we do not model."""
     msg_id = msg.get_msgId()
     if msg_id == MSG_ID_HIGHRES_IMU:
+        if getattr(msg, "id", 0):  # a second or third IMU: only the primary one is a stream
+            return None
         return HighresImu(msg.time_usec, msg.xacc, msg.yacc, msg.zacc, msg.xgyro, msg.ygyro, msg.zgyro)
     if msg_id == MSG_ID_ATTITUDE:
         return Attitude(

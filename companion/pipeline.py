@@ -88,6 +88,8 @@ class FeaturePipeline:
         for batch in self.aligner.pull():
             if batch.segment_start:
                 self._armed = dict.fromkeys(FEATURES, False)
+                if not self.hover.hovering:
+                    self.hover.restart_window()
                 if self.aligner.stats.reboots != self._reboots_seen:
                     # a rebooted autopilot: its position and references start again; a gap
                     # alone keeps the latched hover references

@@ -101,6 +101,8 @@ class AlignerStats:
     gaps: int = 0
     reboots: int = 0
     non_finite: int = 0
+    held_back: int = 0  # far-back samples held as possible reboots and dropped
+    clock_mismatch: int = 0
     ticks: int = 0
 
 
@@ -146,7 +148,7 @@ class Aligner:
         self._emitted_until = -math.inf
         self._segment_start = True
         self._back: dict[str, float | None] = dict.fromkeys(STREAM_FIELDS)
-        self._servo_wrap = 0.0
+        self._clock_warned = False
 
     # ------------------------------------------------------------------ input
 
@@ -157,10 +159,7 @@ class Aligner:
             return
         stream, t, values = sample
         if stream == "servo":  # SERVO_OUTPUT_RAW.time_usec is 32 bits: it wraps every 71.6 min
-            t += self._servo_wrap
-            if self._t[stream] and self._t[stream][-1] - t > 2.0**31:
-                self._servo_wrap += 2.0**32
-                t += 2.0**32
+            t = self._unwrap_servo(t)
         if stream in REQUIRED and not all(math.isfinite(v) for v in values):
             self.stats.non_finite += 1
             return
@@ -171,6 +170,7 @@ class Aligner:
                 return
             if ts[-1] - t > self.config.reboot_s * 1e6 and stream in REQUIRED:
                 if self._reboot_candidate(stream, t):
+                    self.stats.held_back += 1
                     return
                 self._reboot(stream, t)
                 ts, vs = self._t[stream], self._v[stream]
@@ -178,6 +178,10 @@ class Aligner:
                 self.stats.late += 1
                 return
             else:
+                if len(ts) == ts.maxlen:  # a full buffer: the oldest sample makes room
+                    ts.popleft()
+                    vs.popleft()
+                    self.stats.overflow += 1
                 i = _bisect(ts, t)
                 ts.insert(i, t)
                 vs.insert(i, values)
@@ -190,6 +194,19 @@ class Aligner:
         ts.append(t)
         vs.append(values)
         self.stats.accepted[stream] += 1
+
+    def _unwrap_servo(self, t: float) -> float:
+        """Put a 32-bit servo timestamp on the 64-bit boot clock of the other streams.
+
+        The wrap count is the one that brings it nearest the newest required sample (or the
+        servo stream's own newest, before any), so a link joined after 71.6 minutes of uptime
+        works as well as one that saw the wrap happen.
+        """
+        refs = [self._t[s][-1] for s in REQUIRED if self._t[s]]
+        ref = max(refs) if refs else (self._t["servo"][-1] if self._t["servo"] else None)
+        if ref is None:
+            return t
+        return t + round((ref - t) / 2.0**32) * 2.0**32
 
     def _reboot_candidate(self, stream: str, t: float) -> bool:
         """First sample that goes far back: remember it. True while not yet a reboot."""
@@ -216,15 +233,27 @@ class Aligner:
         ready_until = min(self._t[s][-1] for s in REQUIRED)
         if self._next_tick is None:
             start = max(self._t[s][0] for s in REQUIRED)
+            if start - ready_until > self.config.reboot_s * 1e6:
+                # the streams are on different clocks (e.g. HIGHRES_IMU stamped in UNIX time):
+                # nothing can be aligned; say so once and wait
+                if not self._clock_warned:
+                    self._clock_warned = True
+                    self.stats.clock_mismatch += 1
+                    firsts = ", ".join(f"{s} {self._t[s][0] / 1e6:.3f} s" for s in REQUIRED)
+                    self.events.append(AlignerEvent(
+                        "clock", "all", start, f"the streams' clocks disagree ({firsts}): "
+                        "expected every stream stamped with time since boot"))
+                self._trim(ready_until)
+                return []
             self._next_tick = math.ceil(start / self.period_us - 1e-9)
         k0 = self._next_tick
         k1 = math.floor(ready_until / self.period_us + 1e-9)  # last tick index
         if k1 < k0:
             return []
-        ticks = np.arange(k0, k1 + 1, dtype=np.float64) * self.period_us
+        index = self._valid_ticks(k0, k1)
+        ticks = np.asarray(index * self.period_us, dtype=np.float64)
         valid = np.ones(ticks.shape[0], dtype=bool)
         fields: dict[str, Array] = {}
-        gap_at: list[tuple[str, float]] = []
         for s in REQUIRED:
             ts = np.fromiter(self._t[s], dtype=np.float64, count=len(self._t[s]))
             vs = np.asarray(self._v[s], dtype=np.float64)
@@ -233,11 +262,7 @@ class Aligner:
             lo = np.clip(idx - 1, 0, len(ts) - 1)
             exact = ts[hi] == ticks
             span = ts[hi] - ts[lo]
-            ok = exact | ((idx > 0) & (span <= self.config.max_gap_s * 1e6))
-            if not np.all(ok):
-                bad = ticks[~ok]
-                gap_at.append((s, float(bad[0])))
-            valid &= ok
+            valid &= exact | ((idx > 0) & (span <= self.config.max_gap_s * 1e6))
             for j in _ANGLES.get(s, ()):
                 vs[:, j] = np.unwrap(vs[:, j])
             for j, name in enumerate(STREAM_FIELDS[s]):
@@ -258,21 +283,59 @@ class Aligner:
             for j, name in enumerate(names):
                 col = vs[np.clip(idx, 0, None), j]
                 fields[name] = np.where(fresh, col, np.nan)
-        for s, t in gap_at:
-            self.stats.gaps += 1
-            self.events.append(AlignerEvent("gap", s, t, f"no {s} sample for more than "
-                                                         f"{self.config.max_gap_s:g} s"))
         self._next_tick = k1 + 1
-        self._emitted_until = float(ticks[-1])
-        self._trim(float(ticks[-1]))
-        return self._split(ticks, fields, valid)
+        self._emitted_until = k1 * self.period_us
+        self._trim(self._emitted_until)
+        # a batch also breaks where ticks were skipped (a gap between them)
+        breaks = np.concatenate([index[:1] > k0, np.diff(index) > 1])
+        return self._split(ticks, fields, valid, breaks)
 
-    def _split(self, ticks: Array, fields: dict[str, Array], valid: NDArray[np.bool_]
-               ) -> list[AlignedBatch]:
+    def _valid_ticks(self, k0: int, k1: int) -> NDArray[np.int64]:
+        """Tick indices in [k0, k1] outside every gap of a required stream; gaps reported.
+
+        Built without allocating the ticks inside a gap, however long the outage was.
+        """
+        max_gap = self.config.max_gap_s * 1e6
+        gaps: list[tuple[float, float, str]] = []
+        for s in REQUIRED:
+            ts = np.fromiter(self._t[s], dtype=np.float64, count=len(self._t[s]))
+            for i in np.flatnonzero(np.diff(ts) > max_gap):
+                a, b = float(ts[i]), float(ts[i + 1])
+                if b > k0 * self.period_us:
+                    gaps.append((a, b, s))
+        keep: list[tuple[int, int]] = []
+        lo = k0
+        for a, b, s in sorted(gaps):
+            ka = math.floor(a / self.period_us + 1e-9)  # last tick at or before a
+            kb = math.ceil(b / self.period_us - 1e-9)  # first tick at or after b
+            if ka >= lo:
+                keep.append((lo, min(ka, k1)))
+            if kb > lo:
+                if not any(g[0] < a < g[1] for g in gaps):  # one outage, one report
+                    self.stats.gaps += 1
+                    self.events.append(AlignerEvent(
+                        "gap", s, a, f"no {s} sample for {(b - a) / 1e6:.3f} s "
+                                     f"(more than {self.config.max_gap_s:g} s)"))
+                lo = max(lo, kb)
+        if lo <= k1:
+            keep.append((lo, k1))
+        parts = [np.arange(x, y + 1, dtype=np.int64) for x, y in keep if y >= x]
+        return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+
+    def _split(self, ticks: Array, fields: dict[str, Array], valid: NDArray[np.bool_],
+               breaks: NDArray[np.bool_]) -> list[AlignedBatch]:
+        """Runs of valid ticks, split where ticks were skipped; each break starts a segment."""
         out: list[AlignedBatch] = []
-        edges = np.flatnonzero(np.diff(np.concatenate([[0], valid.astype(np.int8), [0]])))
-        for a, b in zip(edges[::2], edges[1::2], strict=True):
-            start = self._segment_start or (a > 0 and not valid[a - 1])
+        if ticks.shape[0] == 0:
+            self._segment_start = True
+            return out
+        starts = valid & (np.concatenate([[True], ~valid[:-1]]) | breaks)
+        edges = np.flatnonzero(starts)
+        for i, a in enumerate(edges):
+            end = int(edges[i + 1]) if i + 1 < len(edges) else len(ticks)
+            run = np.flatnonzero(valid[a:end])
+            b = int(a) + int(run[-1]) + 1 if run.size else int(a)
+            start = self._segment_start or a > 0 or bool(breaks[a])
             out.append(AlignedBatch(ticks[a:b], {k: v[a:b] for k, v in fields.items()}, bool(start)))
             self._segment_start = False
         if not valid[-1]:

@@ -41,6 +41,7 @@ output. The base transformed into itself has N = D: the filter is then exactly t
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, get_args
@@ -290,6 +291,9 @@ class TidTransform:
                 raise ValueError(f"unknown TID variant {v!r} for {k}; expected one of {VARIANTS}")
             chosen[k] = v
         self.variants = chosen
+        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0.0):
+            raise ValueError(f"TID rate must be a positive number of Hz, got {self.rate_hz}")
+        self._restart: dict[str, bool] = {}
         self.ratios: dict[str, TransferFunction] = {}
         self.filters: dict[str, FeatureFilter] = {}
         for name in FEATURES:
@@ -336,9 +340,19 @@ class TidTransform:
             f.reset(x0)
 
     def step(self, feature: str, x: Sequence[float]) -> float:
-        """Transform one sample of one feature; ``x`` is the feature then its derivatives."""
+        """Transform one sample of one feature; ``x`` is the feature then its derivatives.
+
+        A non-finite input returns NaN and restarts the filter, which then starts again at the
+        steady state of the next finite sample: one bad sample never poisons what follows.
+        """
         spec = FEATURES[feature]
         f = self.filters[feature]
+        if not all(math.isfinite(v) for v in x):
+            self._restart[feature] = True
+            return math.nan
+        if self._restart.get(feature, False):
+            self._restart[feature] = False
+            f.reset([x[0] - spec.offset, *([0.0] * (len(x) - 1))])
         if f.identity:
             return float(x[0])
         if spec.offset:

@@ -55,3 +55,16 @@ def test_only_the_bound_autopilot_is_used() -> None:
     p, _, ez = run(recs)
     assert p.binding.system_id == 1 and p.binding.ignored == len(spoof)
     assert np.nanmax(np.abs(ez)) < 1e-9 and math.isclose(p.hover.refs.z_ned, -1.5)
+
+
+def test_hover_needs_the_settle_time_without_a_gap_in_it() -> None:
+    hb = [Received(1, 1, Heartbeat(2, 12, 129, 0, 4))]
+    # 1.5 s of hover, a 0.5 s outage, then hover again: the 2 s settle time restarts after it
+    p, _, _ = run(hb + hover(10, 11.5) + hover(12.0, 16))
+    assert p.hover.declared_at_us is not None
+    assert p.hover.declared_at_us / 1e6 >= 12.0 + BASE.safety.hover_settle_s - 0.01
+
+
+def test_yaw_out_reference_stays_unknown_without_servo_outputs() -> None:
+    p, _, _ = run([Received(1, 1, Heartbeat(2, 12, 129, 0, 4)), *hover(10, 13)])
+    assert p.hover.hovering and math.isnan(p.hover.refs.yaw_out)

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from companion.messages import Attitude, HighresImu, LocalPositionNed, Message
 from companion.profile import load_profile
-from companion.resample import Aligner
+from companion.resample import Aligner, AlignerConfig
 from companion.tid import FEATURES, TidTransform
 
 AIRFRAMES = Path(__file__).resolve().parent.parent / "airframes"
@@ -35,11 +35,12 @@ def message(draw: st.DrawFn) -> Message:
 
 
 @settings(max_examples=150, deadline=None)
-@given(st.lists(message(), max_size=300), st.integers(min_value=1, max_value=50))
+@given(st.lists(message(), max_size=300), st.integers(min_value=1, max_value=50),
+       st.sampled_from([8, 64, 4096]))
 def test_aligner_never_crashes_and_emits_only_finite_increasing_ticks(
-    msgs: list[Message], every: int
+    msgs: list[Message], every: int, buffer: int
 ) -> None:
-    a = Aligner()
+    a = Aligner(AlignerConfig(buffer=buffer))  # small buffers: full-buffer paths too
     batches = a.align_all(msgs, every=every)
     times = np.concatenate([b.time_us for b in batches]) if batches else np.zeros(0)
     if a.stats.reboots == 0:
@@ -58,7 +59,7 @@ def test_a_non_finite_input_shows_in_the_output_and_never_silently_vanishes(
     k = len(TRANSFORM.inputs(feature))
     x = np.zeros((100 + n, k))
     x[where, 0] = np.nan
-    f = TRANSFORM.filters[feature]
-    f.reset()
-    y = f.run(x)
+    TRANSFORM.reset()
+    y = np.array([TRANSFORM.step(feature, list(row)) for row in x])
     assert np.isnan(y[where])  # the NaN is visible where it entered, not replaced by a number
+    assert np.all(np.isfinite(y[where + 1 :]))  # and does not poison what follows

@@ -152,3 +152,55 @@ def test_servo_time_usec_wrap_is_unwrapped() -> None:
     t = np.concatenate([b.time_us for b in batches]) / 1e6
     s = joined(batches, "servo1")
     assert a.stats.late == 0 and np.all(np.isfinite(s[t > t0 + 0.05]))
+
+
+def test_a_reordered_sample_into_a_full_buffer_is_kept_without_crashing() -> None:
+    a = Aligner(AlignerConfig(buffer=16))
+    for k in range(40):  # attitude only: the clock cannot advance, the buffer fills
+        a.push(Attitude(10_000 + 4 * k, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    a.push(Attitude(10_000 + 4 * 40 + 4, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    a.push(Attitude(10_000 + 4 * 40, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))  # swapped on the link
+    assert a.stats.reordered == 1 and a.stats.overflow > 0
+
+
+def test_servo_clock_already_wrapped_when_the_link_starts() -> None:
+    t0 = (2**32 + 600e6) / 1e6  # joined 10 minutes after SERVO_OUTPUT_RAW's clock wrapped
+    msgs = []
+    for _, m in streams(t0, t0 + 1.0):
+        if isinstance(m, ServoOutputRaw):
+            m = ServoOutputRaw(m.time_usec % 2**32, 0, m.servo)
+        msgs.append(m)
+    _, batches = run(msgs)
+    assert np.mean(np.isfinite(joined(batches, "servo1"))) > 0.95
+
+
+def test_a_long_outage_is_skipped_without_building_its_ticks() -> None:
+    import tracemalloc
+
+    a = Aligner()
+    for m in [m for _, m in streams(10, 11)]:
+        a.push(m)
+    first = a.pull()
+    tracemalloc.start()
+    for m in [m for _, m in streams(3610, 3611)]:  # an hour later, same boot clock
+        a.push(m)
+    after = a.pull()
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert peak < 50e6  # an hour of 1 kHz ticks × 30 fields would be ~1.4 GB
+    assert first and after and after[0].segment_start
+    assert a.stats.gaps == 1  # one outage, one report, whichever streams saw it
+    t = np.concatenate([b.time_us for b in after]) / 1e6
+    assert t.min() >= 3610 - 1e-6
+
+
+def test_streams_on_different_clocks_are_reported_not_silently_empty() -> None:
+    epoch = 1_700_000_000_000_000
+    msgs = []
+    for _, m in streams(10, 11):
+        if isinstance(m, HighresImu):  # HIGHRES_IMU stamped in UNIX time, the others since boot
+            m = HighresImu(epoch + m.time_usec, m.xacc, m.yacc, m.zacc, m.xgyro, m.ygyro, m.zgyro)
+        msgs.append(m)
+    a, batches = run(msgs)
+    assert batches == [] and a.stats.clock_mismatch == 1
+    assert any(e.kind == "clock" and "disagree" in e.detail for e in a.events)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -27,14 +28,13 @@ def test_base_into_itself_is_the_identity(variant: str) -> None:
     t = TidTransform(BASE, BASE, variants={f: variant for f in FEATURES})  # type: ignore[misc]
     assert t.is_identity
     for name, spec in FEATURES.items():
-        x = _inputs(3000, len(spec.inputs))
+        x = _inputs(3000, len(t.inputs(name)))
         if spec.offset:
             x[:, 0] += spec.offset
         assert np.max(np.abs(t.run(name, x) - x[:, 0])) < 1e-9
-        if len(spec.inputs) == 1:
-            # the filter itself, not only the identity shortcut: N = D discretises to y = x
-            y = t.filters[name].run(x - spec.offset)
-            assert np.max(np.abs(y - (x[:, 0] - spec.offset))) < 1e-9
+        # the filter itself, not only the identity shortcut: N = D discretises to y = x
+        y = t.filters[name].run(x - np.array([spec.offset] + [0.0] * (x.shape[1] - 1)))
+        assert np.max(np.abs(y - (x[:, 0] - spec.offset))) < 1e-9
 
 
 def test_base_into_itself_filter_without_shortcut_is_identity_on_consistent_derivatives() -> None:
@@ -94,8 +94,10 @@ def test_full_variant_approaches_delay_model_as_pade_order_grows() -> None:
 
 def test_streaming_equals_array_form() -> None:
     every = dict.fromkeys(FEATURES, True)  # the multi-input realisations too
-    t1 = TidTransform(HEXA, BASE, measured_derivatives=every)
-    t2 = TidTransform(HEXA, BASE, measured_derivatives=every)
+    full = dict.fromkeys(FEATURES, "full")  # a real filter for every feature, no identity
+    t1 = TidTransform(HEXA, BASE, variants=full, measured_derivatives=every)  # type: ignore[arg-type]
+    t2 = TidTransform(HEXA, BASE, variants=full, measured_derivatives=every)  # type: ignore[arg-type]
+    assert not any(f.identity for f in t1.filters.values())
     for name, spec in FEATURES.items():
         x = _inputs(1500, len(spec.inputs), seed=3)
         if spec.offset:
@@ -106,13 +108,28 @@ def test_streaming_equals_array_form() -> None:
 
 
 def test_steady_state_reset_starts_without_transient() -> None:
-    t = TidTransform(HEXA, BASE, measured_derivatives={"e_z": True})
+    t = TidTransform(HEXA, BASE, variants={"zacc": "full"}, measured_derivatives={"e_z": True})
+    assert not t.filters["zacc"].identity  # the offset path through a real filter
     t.reset({"e_z": [0.1, 0.0, 0.0], "zacc": [-9.5]})
     y = t.run("e_z", np.tile([0.1, 0.0, 0.0], (200, 1)))
     dc = t.ratios["e_z"].dc_gain
     assert np.allclose(y, 0.1 * dc, rtol=1e-9)
     z = t.run("zacc", np.full((200, 1), -9.5))
+    assert t.ratios["zacc"].dc_gain > 2.0
     assert np.allclose(z, -9.80665 + (-9.5 + 9.80665) * t.ratios["zacc"].dc_gain, rtol=1e-9)
+    # and a level hover at rest stays at −g whatever the gain: the offset is not scaled
+    t.reset({"zacc": [-9.80665]})
+    assert np.allclose(t.run("zacc", np.full((50, 1), -9.80665)), -9.80665, rtol=1e-12)
+
+
+def test_a_non_finite_sample_returns_nan_and_the_filter_recovers() -> None:
+    t = TidTransform(HEXA, BASE)
+    t.reset({"e_z": [0.1]})
+    assert math.isclose(t.step("e_z", [0.1]), 0.1 * t.ratios["e_z"].dc_gain, rel_tol=1e-9)
+    assert math.isnan(t.step("e_z", [math.nan]))
+    after = [t.step("e_z", [0.1]) for _ in range(100)]
+    assert all(math.isfinite(v) for v in after)  # not poisoned: restarted at the steady state
+    assert math.isclose(after[-1], 0.1 * t.ratios["e_z"].dc_gain, rel_tol=1e-9)
 
 
 def test_unstable_base_transform_is_a_profile_error() -> None:
