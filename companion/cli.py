@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -42,6 +43,17 @@ def _default_base() -> str:
     return str(Path(__file__).resolve().parent.parent / "airframes" / "qdrone-base.yaml")
 
 
+def _rate(text: str) -> float:
+    """argparse type: a positive, finite rate in Hz."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a rate in Hz, got {text!r}") from None
+    if not (math.isfinite(v) and 10.0 <= v <= 100_000.0):
+        raise argparse.ArgumentTypeError(f"expected a rate from 10 to 100000 Hz, got {text}")
+    return v
+
+
 def _variants(items: list[str]) -> dict[str, Variant]:
     from companion.tid import FEATURES, VARIANTS
 
@@ -60,6 +72,9 @@ def _cmd_tid_show(args: argparse.Namespace) -> int:
     from companion.tid import FEATURES, VARIANTS, TidTransform, loop_ratio
     from companion.tidplot import bode_plot
 
+    if args.out and Path(args.out).suffix.lower() not in (".png", ".svg", ".pdf"):
+        print(f"error: --out {args.out}: expected a .png, .svg or .pdf file", file=sys.stderr)
+        return 2
     air, base = load_profile(args.airframe), load_profile(args.base)
     t = TidTransform(air, base, args.rate, _variants(args.variant))
     print(f"TID transform {air.name} -> {base.name} at {args.rate:g} Hz")
@@ -75,7 +90,11 @@ def _cmd_tid_show(args: argparse.Namespace) -> int:
             poles = ", ".join(f"{p:.3g}" for p in sorted(h.poles(), key=lambda z: z.real)[-3:])
             print(f"  {loop:<9} {v:<5} DC {h.dc_gain:.4g}  HF {h.hf_gain:.4g}  slowest poles {poles}")
     out = Path(args.out or f"tid-{air.name}-to-{base.name}.png")
-    bode_plot(air, base, out)
+    try:
+        bode_plot(air, base, out)
+    except OSError as exc:
+        print(f"error: cannot write {out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     print(f"\nBode plot written to {out}")
     return 0
 
@@ -97,9 +116,24 @@ def _cmd_tid_apply(args: argparse.Namespace) -> int:
           f"-> {out}")
     print(f"  aligner: duplicates {st.duplicate}, reordered {st.reordered}, late {st.late}, "
           f"gaps {st.gaps}, reboots {st.reboots}; other senders ignored {pipe.binding.ignored}")
+    for e in pipe.aligner.events:
+        if e.kind == "clock":
+            print(f"  {e.detail}")
+    if len(fb) == 0:
+        missing = [name for stream, name in (("attitude", "ATTITUDE"),
+                                             ("position", "LOCAL_POSITION_NED"),
+                                             ("imu", "HIGHRES_IMU"))
+                   if st.accepted[stream] == 0]
+        why = (f"the log has no {', '.join(missing)} from the autopilot" if missing
+               else "the streams never overlapped on the autopilot's clock")
+        print(f"error: {args.log}: no TID sample: {why}; expected ATTITUDE, "
+              f"LOCAL_POSITION_NED and HIGHRES_IMU", file=sys.stderr)
+        return 1
+    has_target = st.accepted["target"] > 0
     if pipe.hover.declared_at_us is None:
-        print("  hover was never declared and no POSITION_TARGET_LOCAL_NED was streamed: "
-              "e_z is empty (no altitude reference)")
+        print("  hover was never declared (speed, tilt limits of the profile): yaw and yaw_out "
+              "are empty" + ("" if has_target else ", and so is e_z (no POSITION_TARGET_LOCAL_NED "
+                                                    "either: no altitude reference)"))
     return 0
 
 
@@ -124,7 +158,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from companion.sim import simulate
 
     base = load_profile(_default_base())
-    air = load_profile(Path(_default_base()).with_name(args.airframe + ".yaml"))
+    name = args.airframe
+    path = Path(name) if name.endswith((".yaml", ".yml")) or "/" in name else \
+        Path(_default_base()).with_name(name + ".yaml")
+    air = load_profile(path)
     print(f"handover-companion demo: {air.name} hovering, a person pulls the payload down once.")
     r = simulate(air, "sdp", args.seed, duration_s=12.0)
     it = r.interactions[0]
@@ -169,9 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("log", metavar="LOG.tlog")
         p.add_argument("--airframe", required=True, help="airframe profile (YAML)")
         p.add_argument("--base", default=_default_base(), help="base profile (default: %(default)s)")
-        p.add_argument("--rate", type=float, default=1000.0, help="TID rate in Hz (default 1000)")
+        p.add_argument("--rate", type=_rate, default=1000.0, help="TID rate in Hz (default 1000)")
         p.add_argument("--variant", action="append", default=[], metavar="FEATURE=VARIANT",
-                       help="override a feature's transform variant (eq14, eq15, eq17, full)")
+                       help="override a feature's transform variant (eq14, eq15, eq17, full, none)")
         p.add_argument("--out", help="output file (PNG for show, CSV for apply)")
         p.set_defaults(func=_cmd_tid_show if name == "show" else _cmd_tid_apply)
 
@@ -179,7 +216,8 @@ def build_parser() -> argparse.ArgumentParser:
     register_sim(sub)
 
     p = sub.add_parser("demo", help="run the service against the built-in simulated autopilot")
-    p.add_argument("--airframe", default="f550-hexa", help="shipped airframe name (default %(default)s)")
+    p.add_argument("--airframe", default="f550-hexa",
+                   help="a shipped airframe's name or a profile path (default %(default)s)")
     p.add_argument("--seed", type=int, default=3)
     p.set_defaults(func=_cmd_demo)
     return parser

@@ -101,3 +101,35 @@ def test_tid_apply_on_a_non_tlog_fails_cleanly(tmp_path: Path, capsys: pytest.Ca
     bad.write_text("hello, this is not a telemetry log\n" * 20)
     assert main(["tid", "apply", str(bad), "--airframe", str(AIRFRAMES / "f550-hexa.yaml")]) == 2
     assert "notes.tlog" in capsys.readouterr().err
+
+
+def test_tid_commands_reject_bad_arguments_with_one_line(tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    hexa = str(AIRFRAMES / "f550-hexa.yaml")
+    assert main(["tid", "show", "--airframe", hexa, "--out", str(tmp_path / "x.csv")]) == 2
+    assert "expected a .png" in capsys.readouterr().err
+    assert main(["tid", "show", "--airframe", hexa, "--out", "/nonexistent/dir/x.png"]) == 2
+    assert "cannot write" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:
+        main(["tid", "show", "--airframe", hexa, "--rate", "nan"])
+    assert exit_.value.code == 2 and "--rate" in capsys.readouterr().err
+
+
+def test_tid_apply_without_telemetry_names_what_is_missing(tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    log = tmp_path / "heartbeats.tlog"
+    with TlogWriter(log) as w:
+        for k in range(5):
+            w.write(k * 1_000_000, Heartbeat(2, 12, 129, 0, 4), system_id=1, component_id=1)
+            w.write(k * 1_000_000 + 10, Attitude(k * 1000, 0, 0, 0, 0, 0, 0), system_id=1,
+                    component_id=1)
+    assert main(["tid", "apply", str(log), "--airframe", str(AIRFRAMES / "f550-hexa.yaml"),
+                 "--out", str(tmp_path / "f.csv")]) == 1
+    err = capsys.readouterr().err
+    assert "LOCAL_POSITION_NED" in err and "HIGHRES_IMU" in err and "ATTITUDE," not in err.split(":")[2]
+
+
+def test_demo_takes_a_profile_path(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["demo", "--airframe", str(AIRFRAMES / "qdrone-base.yaml")]) == 0
+    out = capsys.readouterr().out
+    assert "qdrone-base hovering" in out and "e_z" in out
