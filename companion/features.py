@@ -43,6 +43,7 @@ class References:
     z_ned: float = math.nan
     yaw: float = math.nan
     yaw_out: float = math.nan
+    acc_norm: float = math.nan  # mean ‖a‖ at hover: the airframe's noise and vibration floor
 
 
 def yaw_output(batch: AlignedBatch, motors: Motors) -> Array:
@@ -101,6 +102,7 @@ class HoverLatch:
         self._z: deque[float] = deque(maxlen=self.window)
         self._yaw: deque[float] = deque(maxlen=self.window)
         self._out: deque[float] = deque(maxlen=self.window)
+        self._acc: deque[float] = deque(maxlen=self.window)
         self.refs = References()
         self.declared_at_us: float | None = None
 
@@ -114,6 +116,7 @@ class HoverLatch:
         self._z.clear()
         self._yaw.clear()
         self._out.clear()
+        self._acc.clear()
 
     @property
     def hovering(self) -> bool:
@@ -128,15 +131,16 @@ class HoverLatch:
         ok = (speed <= self.safety.max_speed_m_s) & (
             tilt(f["roll"], f["pitch"]) <= math.radians(self.safety.max_tilt_deg))
         yaw_out = yaw_output(batch, self.motors)
+        acc = np.linalg.norm(inertial_acceleration_ned(
+            f["xacc"], f["yacc"], f["zacc"], f["roll"], f["pitch"], f["yaw"]), axis=1)
         for i in range(len(batch)):
             if not ok[i]:
-                self._z.clear()
-                self._yaw.clear()
-                self._out.clear()
+                self.restart_window()
                 continue
             self._z.append(float(f["z"][i]))
             self._yaw.append(float(f["yaw"][i]))
             self._out.append(float(yaw_out[i]))
+            self._acc.append(float(acc[i]))
             if len(self._z) == self.window:
                 yaws = np.unwrap(np.asarray(self._yaw))
                 out = np.asarray(self._out)
@@ -145,6 +149,7 @@ class HoverLatch:
                     yaw=float(wrap_pi(np.mean(yaws))),
                     # no servo stream, or a stale one: yaw_out stays unknown (NaN), never absolute
                     yaw_out=float(np.mean(out)) if np.all(np.isfinite(out)) else math.nan,
+                    acc_norm=float(np.mean(self._acc)),
                 )
                 self.declared_at_us = float(batch.time_us[i])
                 return i

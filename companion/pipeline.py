@@ -118,8 +118,13 @@ class FeaturePipeline:
     def _process(self, batch: AlignedBatch, refs: features.References) -> FeatureBatch:
         phys = features.compute(batch, refs, self.airframe.motors)
         tid: dict[str, Array] = {}
-        for name in FEATURES:
+        for name, spec in FEATURES.items():
             x = np.column_stack([phys[k] for k in self.transform.inputs(name)])
+            # the deviation from the hover mean (NaN, so no TID value, until hover is latched)
+            base = getattr(refs, name) if spec.hover_baseline else 0.0
+            if spec.hover_baseline:
+                x = x.copy()
+                x[:, 0] -= base
             y = np.full(len(batch), np.nan)
             finite = np.all(np.isfinite(x), axis=1)
             # contiguous finite runs; a run that starts after NaNs restarts the filter
@@ -128,7 +133,7 @@ class FeaturePipeline:
                 if a > 0 or not self._armed[name]:
                     x0 = [float(x[a, 0])] + [0.0] * (x.shape[1] - 1)
                     self._reset_one(name, x0)
-                y[a:b] = self.transform.run(name, x[a:b])
+                y[a:b] = self.transform.run(name, x[a:b]) + base
                 self._armed[name] = True
             if len(batch) and not finite[-1]:
                 self._armed[name] = False

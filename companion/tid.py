@@ -134,18 +134,23 @@ class FeatureSpec:
 
     ``inputs`` names the feature followed by its measured derivatives (order 0, 1, 2).
     ``offset`` is the value at rest (specific force z ≈ −g): the deviation is transformed.
+    ``hover_baseline``: the feature's value at rest is not known in advance (‖a‖ is a rectified
+    signal whose mean at rest is the airframe's noise and vibration): the pipeline transforms
+    the deviation from the mean latched at hover and adds that mean back, so the transform
+    scales the interaction, not the airframe's noise floor.
     """
 
     loop: LoopName
     inputs: tuple[str, ...]
     offset: float = 0.0
     controller: bool = False  # a controller output: also apply the controller ratio
+    hover_baseline: bool = False
 
 
 FEATURES: dict[str, FeatureSpec] = {
     # SDP / CDDP (paper Table 3)
     "e_z": FeatureSpec("altitude", ("e_z", "e_z_rate", "e_z_acc")),
-    "acc_norm": FeatureSpec("altitude", ("acc_norm",)),
+    "acc_norm": FeatureSpec("altitude", ("acc_norm",), hover_baseline=True),
     "tilt": FeatureSpec("tilt", ("tilt",)),
     # SYT (paper §3.1)
     "roll": FeatureSpec("tilt", ("roll", "roll_rate")),

@@ -84,7 +84,8 @@ def test_tid_apply_base_into_itself_is_identity(tmp_path: Path) -> None:
     assert main(["tid", "apply", str(log), "--airframe", base, "--base", base, "--out", str(out)]) == 0
     d = read_csv(out)
     for n in ("e_z", "acc_norm", "tilt", "roll", "zacc"):
-        ok = np.isfinite(d[n])
+        ok = np.isfinite(d[n]) & np.isfinite(d[f"tid_{n}"])  # acc_norm's TID waits for hover
+        assert ok.sum() > 1500
         assert np.allclose(d[f"tid_{n}"][ok], d[n][ok], atol=1e-9)
 
 
