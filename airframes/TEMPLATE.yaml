@@ -4,7 +4,7 @@
 name: my-airframe                # short identifier, used in logs and model cards
 description: what it is          # optional, free text
 autopilot: px4                   # px4 | ardupilot | auto (auto: read it from the HEARTBEAT)
-mass_kg: 1.5                     # measured take-off mass with the payload, on a scale
+mass_kg: 1.5                     # measured take-off mass with the payload, on a scale (0.01–1000)
 
 # The identified inner loops. Each loop follows the model of paper section 2:
 #   M x'' = f − (M / T_1) x' + F_ext,   T_p f' + f = K_p u(t − tau),   u = K_c e + K_d e'
@@ -23,6 +23,9 @@ mass_kg: 1.5                     # measured take-off mass with the payload, on a
 #                the TID transform of that loop is then only as good as the guess
 # The altitude loop's inertia is mass_kg; tilt and yaw carry their own moment of inertia
 # (inertia_kg_m2), from CAD or a bifilar pendulum test.
+# Accepted ranges: K_c, K_d, K_eq in (0, 1e6] (K_d > 0: the model is a PD loop); T_p, T_1 in
+# [0.001, 100] s; tau in [0, 1] s; inertia_kg_m2 in [1e-6, 100] kg·m². Write exponents with a
+# dot and a sign (5.0e-1, 1.5e+3): YAML reads 5e-1 as text.
 # Loading checks that each loop, with its controller, is a stable closed loop.
 loops:
   altitude: {K_c: 30.0, K_d: 8.0, K_eq: 0.4, T_p: 0.05, T_1: 0.25, tau: 0.03, assumed: false}
@@ -32,8 +35,9 @@ loops:
         inertia_kg_m2: 0.04, assumed: true}
 
 # Message rates to ask the autopilot for (Hz) with MAV_CMD_SET_MESSAGE_INTERVAL. The three
-# first are needed (> 0); 0 turns the last two off. The TID runs at its own rate (1 kHz by
-# default): slower streams are interpolated onto it.
+# first are needed, 10 to 2000 Hz (the aligner treats samples more than 0.25 s apart as a gap);
+# the last two are 0 (off) or 1 to 2000 Hz. The TID runs at its own rate (1 kHz by default):
+# slower streams are interpolated onto it.
 streams:
   attitude_hz: 100
   local_position_ned_hz: 50

@@ -25,7 +25,8 @@ safety:
   hover_settle_s: 2.0
   allowed_modes: [GUIDED, LOITER, POSHOLD, AUTO]
 motors:
-  # ArduPilot hexa X: motors 1, 4, 5 clockwise... as SERVO1..6; check your frame's motor order.
+  # ArduPilot Hexa-X order: motors 1, 3, 6 clockwise, 2, 4, 5 counter-clockwise, as SERVO1..6;
+  # check your frame's motor order.
   spin: [cw, ccw, cw, ccw, ccw, cw]
   pwm_min: 1000
   pwm_max: 2000

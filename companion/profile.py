@@ -6,10 +6,23 @@ model of :mod:`companion.loopmodel`), the telemetry rates to ask for, how to hol
 release, the safety limits of the release gate, and the motors' spin directions (for the
 yaw-loop feature). ``airframes/TEMPLATE.yaml`` documents every key.
 
-Loading checks everything: an unknown key, a wrong type, a missing field, a non-physical value
-or a loop whose identified closed loop is unstable is a :class:`ProfileError` naming the file,
-the key and what was expected. Nothing is silently defaulted except the keys the template marks
-as optional.
+Loading checks everything: a file that is not UTF-8 text, a duplicated key, an unknown key, a
+wrong type, a missing field, a value outside its physical range or a loop whose identified
+closed loop is unstable is a :class:`ProfileError` naming the file, the key and what was
+expected. Nothing is silently defaulted except the keys the template marks as optional.
+
+The physical ranges (wide: they catch typos and unit slips, not unusual airframes):
+
+* ``mass_kg`` in [0.01, 1000] kg;
+* each loop's ``K_c``, ``K_d`` and ``K_eq`` in (0, 1e6]: ``K_d`` must be > 0, the model is a PD
+  loop (with K_d = 0 the TID controller ratio is improper);
+* ``T_p`` and ``T_1`` in [0.001, 100] s, ``tau`` in [0, 1] s;
+* the tilt and yaw loops' ``inertia_kg_m2`` in [1e-6, 100] kg·m²;
+* the attitude, local position and high-resolution IMU streams in [10, 2000] Hz (the aligner,
+  :mod:`companion.resample`, treats samples more than 0.25 s apart as a gap); the servo output
+  and position target streams 0 (off) or in [1, 2000] Hz.
+
+A loop whose closed-loop poles cannot be computed is an error naming the loop.
 """
 
 from __future__ import annotations
@@ -20,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, cast
 
+import numpy as np
 import yaml
 
 from companion.errors import ProfileError
@@ -28,6 +42,18 @@ from companion.loopmodel import closed_loop_poles
 AutopilotKind = Literal["px4", "ardupilot", "auto"]
 HoldMethod = Literal["auto", "loiter", "brake", "guided", "reposition", "offboard"]
 ReleaseMethod = Literal["gripper", "servo", "dynamixel"]
+
+# Physical ranges, see the module docstring: (low, high, whether low itself is allowed).
+MASS_KG = (0.01, 1000.0, True)
+GAIN = (0.0, 1e6, False)  # K_c, K_d, K_eq
+TIME_CONSTANT_S = (1e-3, 100.0, True)  # T_p, T_1
+DELAY_S = (0.0, 1.0, True)  # tau
+INERTIA_KG_M2 = (1e-6, 100.0, True)
+# The aligner (companion.resample) treats samples more than 0.25 s apart as a gap; 10 Hz leaves
+# at least two samples in every such window.
+MIN_REQUIRED_STREAM_HZ = 10.0
+MIN_OPTIONAL_STREAM_HZ = 1.0
+MAX_STREAM_HZ = 2000.0
 
 _HOLD_BY_AUTOPILOT: dict[str, set[str]] = {
     "px4": {"auto", "loiter", "reposition", "offboard"},
@@ -147,17 +173,33 @@ def load_profile(path: str | Path) -> Profile:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ProfileError(p, "(file)", f"cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        bad = exc.object[exc.start]
+        line = exc.object[: exc.start].count(b"\n") + 1
+        raise ProfileError(
+            p, "(file)",
+            f"not UTF-8 text (byte 0x{bad:02x} on line {line}); expected a YAML text file saved as"
+            f" UTF-8",
+        ) from None
     return parse_profile(text, p)
 
 
 def parse_profile(text: str, path: str | Path = "<string>") -> Profile:
     """Validate profile YAML text; ``path`` only names the source in errors."""
     try:
-        raw = yaml.safe_load(text)
+        raw = yaml.load(text, Loader=_Loader)  # _Loader is a SafeLoader
+    except _DuplicateKeyError as exc:
+        raise ProfileError(
+            path, exc.key,
+            f"duplicate key (again on line {exc.line}); expected each key once: YAML would"
+            f" silently keep only the last value",
+        ) from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark is not None else "(file)"
         raise ProfileError(path, where, f"not valid YAML: {getattr(exc, 'problem', exc)}") from None
+    except RecursionError:
+        raise ProfileError(path, "(file)", "not valid YAML: nested too deeply") from None
     r = _Reader(path)
     top = r.mapping(raw, "")
     r.keys(
@@ -167,7 +209,7 @@ def parse_profile(text: str, path: str | Path = "<string>") -> Profile:
                   "safety", "motors"},
         optional={"description"},
     )
-    mass = r.positive(top, "mass_kg")
+    mass = r.in_range(top, "mass_kg", "", MASS_KG, "kg")
     autopilot = r.choice(top, "autopilot", ("px4", "ardupilot", "auto"))
     loops_raw = r.mapping(top["loops"], "loops")
     r.keys(loops_raw, "loops", required={"altitude", "tilt", "yaw"})
@@ -198,17 +240,32 @@ def _loop(r: _Reader, raw: object, key: str, *, mass: float | None) -> Loop:
         names.add("inertia_kg_m2")
     r.keys(m, key, required=names)
     loop = Loop(
-        K_c=r.positive(m, "K_c", key),
-        K_d=r.non_negative(m, "K_d", key),
-        K_eq=r.positive(m, "K_eq", key),
-        T_p=r.positive(m, "T_p", key),
-        T_1=r.positive(m, "T_1", key),
-        tau=r.non_negative(m, "tau", key),
-        inertia=mass if mass is not None else r.positive(m, "inertia_kg_m2", key),
+        K_c=r.in_range(m, "K_c", key, GAIN),
+        K_d=r.in_range(m, "K_d", key, GAIN,
+                       note="the model is a PD loop: K_d = 0 makes the TID controller ratio improper"),
+        K_eq=r.in_range(m, "K_eq", key, GAIN),
+        T_p=r.in_range(m, "T_p", key, TIME_CONSTANT_S, "s"),
+        T_1=r.in_range(m, "T_1", key, TIME_CONSTANT_S, "s"),
+        tau=r.in_range(m, "tau", key, DELAY_S, "s"),
+        inertia=mass if mass is not None else r.in_range(m, "inertia_kg_m2", key, INERTIA_KG_M2,
+                                                          "kg·m²"),
         assumed=r.boolean(m, "assumed", key),
     )
-    poles = closed_loop_poles(loop.K_c, loop.K_d, loop.K_eq, loop.T_p, T_1=loop.T_1, tau=loop.tau)
-    worst = max(p.real for p in poles)
+    try:
+        with np.errstate(all="ignore"):
+            poles = closed_loop_poles(loop.K_c, loop.K_d, loop.K_eq, loop.T_p, T_1=loop.T_1,
+                                      tau=loop.tau)
+        ok = poles.size > 0 and bool(np.all(np.isfinite(poles)))
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+        ok = False
+    if not ok:
+        raise ProfileError(
+            r.path, key,
+            "the closed-loop poles of this loop cannot be computed (the numbers overflow or"
+            " vanish); expected loop parameters of ordinary magnitudes: check K_c, K_d, K_eq, T_p,"
+            " T_1, tau",
+        )
+    worst = float(np.max(poles.real))
     if worst >= 0.0:
         raise ProfileError(
             r.path, key,
@@ -224,13 +281,23 @@ def _streams(r: _Reader, raw: object) -> Streams:
     fields = ("attitude_hz", "local_position_ned_hz", "highres_imu_hz", "servo_output_raw_hz",
               "position_target_local_ned_hz")
     r.keys(m, "streams", required=set(fields))
-    s = Streams(*(r.non_negative(m, f, "streams") for f in fields))
-    for f in ("attitude_hz", "local_position_ned_hz", "highres_imu_hz"):
-        if getattr(s, f) <= 0.0:
-            raise ProfileError(r.path, f"streams.{f}", "expected a rate > 0 Hz: the detector needs it")
-        if getattr(s, f) > 2000.0:
-            raise ProfileError(r.path, f"streams.{f}", "expected at most 2000 Hz")
-    return s
+    rates = {f: r.non_negative(m, f, "streams") for f in fields}
+    for f, hz in rates.items():
+        if f in ("attitude_hz", "local_position_ned_hz", "highres_imu_hz"):
+            if not MIN_REQUIRED_STREAM_HZ <= hz <= MAX_STREAM_HZ:
+                raise ProfileError(
+                    r.path, f"streams.{f}",
+                    f"expected a rate in [{MIN_REQUIRED_STREAM_HZ:g}, {MAX_STREAM_HZ:g}] Hz, got"
+                    f" {hz:g}: the detector needs this stream, and the aligner treats samples more"
+                    f" than 0.25 s apart as a gap",
+                )
+        elif hz != 0.0 and not MIN_OPTIONAL_STREAM_HZ <= hz <= MAX_STREAM_HZ:
+            raise ProfileError(
+                r.path, f"streams.{f}",
+                f"expected 0 (off) or a rate in [{MIN_OPTIONAL_STREAM_HZ:g}, {MAX_STREAM_HZ:g}] Hz,"
+                f" got {hz:g}",
+            )
+    return Streams(**rates)
 
 
 def _hold(r: _Reader, raw: object, autopilot: str) -> Hold:
@@ -349,12 +416,33 @@ class _Reader:
 
     def number(self, m: Mapping[str, Any], key: str, section: str = "") -> float:
         v = m[key]
+        if isinstance(v, str):
+            raise ProfileError(self.path, self._key(section, key),
+                               f"expected a number, got {_describe_string(v)}")
         if isinstance(v, bool) or not isinstance(v, int | float):
             raise ProfileError(self.path, self._key(section, key),
                                f"expected a number, got {v!r}")
-        if not math.isfinite(v):
+        try:
+            x = float(v)
+        except OverflowError:
+            raise ProfileError(
+                self.path, self._key(section, key),
+                f"expected a finite number, got an integer of {len(str(abs(v)))} digits",
+            ) from None
+        if not math.isfinite(x):
             raise ProfileError(self.path, self._key(section, key), f"expected a finite number, got {v}")
-        return float(v)
+        return x
+
+    def in_range(self, m: Mapping[str, Any], key: str, section: str,
+                 bounds: tuple[float, float, bool], unit: str = "", *, note: str = "") -> float:
+        """A number in [lo, hi] (or (lo, hi] when ``bounds[2]`` is false)."""
+        lo, hi, lo_closed = bounds
+        v = self.number(m, key, section)
+        if (v >= lo if lo_closed else v > lo) and v <= hi:
+            return v
+        interval = f"{'[' if lo_closed else '('}{lo:g}, {hi:g}]" + (f" {unit}" if unit else "")
+        raise ProfileError(self.path, self._key(section, key),
+                           f"expected a value in {interval}, got {v:g}" + (f" ({note})" if note else ""))
 
     def positive(self, m: Mapping[str, Any], key: str, section: str = "") -> float:
         v = self.number(m, key, section)
@@ -396,3 +484,89 @@ class _Reader:
             raise ProfileError(self.path, self._key(section, key),
                                f"expected one of {list(options)}, got {v!r}")
         return cast(str, v)
+
+
+def _describe_string(v: str) -> str:
+    """``v`` for a "got ..." message; says so when the string reads as a number."""
+    try:
+        float(v)
+    except ValueError:
+        return repr(v)
+    if _yaml_number(v):
+        return f"the string {v!r} (it is quoted: write it without quotes)"
+    fixed = _yaml_float_spelling(v)
+    if fixed is None:
+        return f"the string {v!r} (YAML reads {v.strip()} as text)"
+    return f"the string {v!r} (YAML reads {v.strip()} as text: write {fixed})"
+
+
+def _yaml_number(text: str) -> bool:
+    """Whether ``text``, written as a plain YAML scalar, loads as a number."""
+    try:
+        x = yaml.safe_load(text)
+    except yaml.YAMLError:
+        return False
+    return isinstance(x, int | float) and not isinstance(x, bool)
+
+
+def _yaml_float_spelling(text: str) -> str | None:
+    """A spelling of the float in ``text`` that YAML 1.1 reads as a number (5e-1 → 5.0e-1)."""
+    for candidate in (text.strip(), repr(float(text))):
+        mantissa, e, exponent = candidate.replace("E", "e").partition("e")
+        if "." not in mantissa:
+            mantissa += ".0"
+        if e and exponent[:1] not in ("+", "-"):
+            exponent = "+" + exponent
+        fixed = mantissa + e + exponent
+        if _yaml_number(fixed) and math.isfinite(float(fixed.replace("_", ""))):
+            return fixed
+    return None
+
+
+class _DuplicateKeyError(Exception):
+    def __init__(self, key: str, line: int) -> None:
+        super().__init__(key)
+        self.key = key
+        self.line = line
+
+
+class _Loader(yaml.SafeLoader):
+    """A SafeLoader whose mappings reject a key given twice, naming its dotted path."""
+
+    _paths: dict[int, str]
+
+    def construct_document(self, node: yaml.Node) -> Any:
+        self._paths = {}
+        self._index(node, "", set())
+        return super().construct_document(node)
+
+    def _index(self, node: yaml.Node, path: str, seen: set[int]) -> None:
+        if id(node) in seen:  # an alias: indexed where its anchor is
+            return
+        seen.add(id(node))
+        if isinstance(node, yaml.MappingNode):
+            self._paths[id(node)] = path
+            for k, v in node.value:
+                name = str(k.value) if isinstance(k, yaml.ScalarNode) else "?"
+                self._index(v, f"{path}.{name}" if path else name, seen)
+        elif isinstance(node, yaml.SequenceNode):
+            for i, v in enumerate(node.value):
+                self._index(v, f"{path}[{i}]", seen)
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        # before SafeLoader flattens merge keys (<<), which a later key may override
+        seen: set[Any] = set()
+        for k, _ in node.value:
+            if k.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = self.construct_object(k, deep=True)
+            try:
+                duplicate = key in seen
+            except TypeError:  # unhashable: SafeLoader reports it
+                continue
+            if duplicate:
+                path = self._paths.get(id(node), "")
+                raise _DuplicateKeyError(f"{path}.{key}" if path else str(key),
+                                         k.start_mark.line + 1)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)

@@ -68,3 +68,21 @@ def test_hover_needs_the_settle_time_without_a_gap_in_it() -> None:
 def test_yaw_out_reference_stays_unknown_without_servo_outputs() -> None:
     p, _, _ = run([Received(1, 1, Heartbeat(2, 12, 129, 0, 4)), *hover(10, 13)])
     assert p.hover.hovering and math.isnan(p.hover.refs.yaw_out)
+
+
+def test_acc_norm_noise_floor_is_not_scaled_by_the_transform() -> None:
+    hexa = load_profile(Path(__file__).resolve().parent.parent / "airframes" / "f550-hexa.yaml")
+    rng = np.random.default_rng(0)
+    recs = [Received(1, 1, Heartbeat(2, 3, 129, 0, 4))]
+    for r in hover(10, 16):
+        m = r.message
+        if isinstance(m, HighresImu):  # vibration: the rectified ‖a‖ has a non-zero mean at rest
+            m = HighresImu(m.time_usec, *(rng.normal(0, 0.3, 2)), -9.80665 + rng.normal(0, 0.7),
+                           0.0, 0.0, 0.0)
+        recs.append(Received(1, 1, m))
+    p = FeaturePipeline(hexa, BASE)
+    fb = concat(p.run(recs))
+    ok = np.isfinite(fb.tid["acc_norm"])
+    assert ok.sum() > 2000 and p.transform.ratios["acc_norm"].dc_gain > 2.5
+    floor, tid_floor = np.median(fb.physical["acc_norm"][ok]), np.median(fb.tid["acc_norm"][ok])
+    assert floor > 0.3 and abs(tid_floor - floor) < 0.15 * floor  # not 2.7 × the floor
