@@ -11,7 +11,7 @@ import pytest
 from scipy import signal
 
 from companion.cli import main
-from companion.errors import ScenarioError
+from companion.errors import DatasetError, ScenarioError
 from companion.loopmodel import impedance
 from companion.messages import (
     Attitude,
@@ -25,6 +25,7 @@ from companion.profile import Profile, load_profile
 from companion.sim import SCENARIOS, simulate
 from companion.sim.dataset import load_messages, read_manifest, write_dataset
 from companion.sim.people import BASE_ALTITUDE, BASE_YAW, PeopleConfig
+from companion.sim.scenarios import check_options
 from companion.sim.tlogfile import side_file, write_tlog
 from companion.tlog import read_tlog
 
@@ -287,3 +288,158 @@ def test_cli_dataset(tmp_path: Path) -> None:
                  "hover,brush", "--seeds", "0:2", "--out", str(out), "--duration", "5"])
     assert code == 0
     assert len(read_manifest(out).entries) == 4
+
+
+# ---------------------------------------------------------------- bad input: one line, no traceback
+
+HEXA_YAML = str(AIRFRAMES / "f550-hexa.yaml")
+
+
+def _one_error_line(code: int, capsys: pytest.CaptureFixture[str], *needles: str,
+                    only: bool = True) -> str:
+    """A non-zero exit and ``error: ...`` as the (only, or last) line of stderr, naming ``needles``."""
+    err = capsys.readouterr().err
+    assert code != 0
+    assert "Traceback" not in err
+    lines = err.strip().splitlines()
+    if only:
+        assert len(lines) == 1, err
+    assert lines[-1].startswith("error: "), err
+    for needle in needles:
+        assert needle in lines[-1], err
+    return lines[-1]
+
+
+@pytest.mark.parametrize(("extra", "needles"), [
+    (["--scenario", "sdp+wind", "--wind", "nan"], ["wind_m_s=nan", "0 to 15 m/s"]),
+    (["--scenario", "sdp+wind", "--wind", "1e6"], ["wind_m_s=1000000.0", "0 to 15 m/s"]),
+    (["--scenario", "sdp+wind", "--wind", "-5"], ["wind_m_s=-5.0", "0 to 15 m/s"]),
+    (["--scenario", "wind", "--wind", "inf"], ["wind_m_s=inf"]),
+    (["--scenario", "sdp", "--wind", "3"], ["no wind", "sdp+wind"]),
+    (["--scenario", "hover", "--duration", "1e7"], ["duration_s=10000000.0", "1 to 3600 seconds"]),
+    (["--scenario", "hover", "--duration", "nan"], ["duration_s=nan"]),
+    (["--scenario", "hover", "--duration", "0.0001"], ["duration_s=0.0001"]),
+    (["--scenario", "hover", "--duration", "-1"], ["duration_s=-1.0"]),
+    (["--scenario", "move", "--duration", "3"], ["'move'", "at least 4 s"]),
+    (["--scenario", "hover", "--rate", "0"], ["rate_hz=0.0", "100 to 100000 Hz"]),
+    (["--scenario", "hover", "--rate", "1e9"], ["rate_hz=1000000000.0"]),
+    (["--scenario", "hover", "--duration", "100", "--rate", "100000"], ["10000000 steps", "at most 3600000"]),
+    (["--scenario", "sdp", "--count", "0"], ["count=0"]),
+    (["--scenario", "sdp", "--count", "100000000"], ["too short for 100000000 interaction(s)"]),
+    (["--scenario", "hover", "--count", "5"], ["count=5", "no interaction"]),
+    (["--scenario", "hover", "--seed", "-1"], ["seed=-1", "non-negative"]),
+    (["--scenario", "hover+gust"], ["unknown scenario part 'gust'"]),
+    (["--scenario", "hover", "--airframe", "/nonexistent/airframe.yaml"], ["/nonexistent/airframe.yaml"]),
+], ids=lambda x: "_".join(x) if isinstance(x, list) else None)
+def test_cli_sim_refuses_bad_options_in_one_line(extra: list[str], needles: list[str], tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    log = tmp_path / "x.tlog"
+    code = main(["sim", "--airframe", HEXA_YAML, "--out", str(log), *extra])
+    _one_error_line(code, capsys, *needles)
+    assert not log.exists()
+
+
+@pytest.mark.parametrize(("wind", "message"), [
+    (float("nan"), "wind_m_s=nan"), (1e6, "0 to 15 m/s"), (-5.0, "0 to 15 m/s"),
+    (15.01, "0 to 15 m/s"), (float("inf"), "wind_m_s=inf")])
+def test_simulate_refuses_a_wind_that_is_not_0_to_15_m_s(wind: float, message: str) -> None:
+    with pytest.raises(ScenarioError, match=message):
+        simulate(HEXA, "sdp+wind", 1, wind_m_s=wind)
+
+
+def test_simulate_caps_duration_and_steps_and_accepts_the_limits() -> None:
+    with pytest.raises(ScenarioError, match="1 to 3600 seconds"):
+        simulate(HEXA, "hover", 0, duration_s=1e7)
+    with pytest.raises(ScenarioError, match="at most 3600000"):
+        simulate(HEXA, "hover", 0, duration_s=3600.0, rate_hz=2000.0)
+    with pytest.raises(ScenarioError, match="non-negative integer"):
+        simulate(HEXA, "hover", 1.5, duration_s=2.0)  # type: ignore[arg-type]
+    assert check_options("sdp+wind", 0, duration_s=3600.0, rate_hz=1000.0, wind_m_s=15.0) == ("sdp", "wind")
+    calm = simulate(HEXA, "wind", 0, duration_s=1.0, wind_m_s=0.0)
+    gale = simulate(HEXA, "wind", 0, duration_s=1.0, wind_m_s=15.0)
+    assert calm.events[0].params["mean_m_s"] == 0.0 and gale.events[0].params["mean_m_s"] == 15.0
+
+
+@pytest.mark.parametrize(("where", "needles"), [
+    ("missing/x.tlog", ["does not exist"]),
+    (".", ["is a folder"]),
+    ("file.tlog/x.tlog", ["is not a folder"]),
+])
+def test_cli_sim_refuses_an_out_it_cannot_write_before_simulating(
+        where: str, needles: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "file.tlog").write_bytes(b"keep")
+    code = main(["sim", "--airframe", HEXA_YAML, "--scenario", "hover", "--out", str(tmp_path / where)])
+    _one_error_line(code, capsys, *needles)
+    assert (tmp_path / "file.tlog").read_bytes() == b"keep"
+
+
+@pytest.mark.parametrize("argv", [
+    ["--seed", "abc"], ["--count", "1.5"], ["--rate", "fast"], ["--duration", ""], ["--wind", "x"]])
+def test_cli_sim_type_errors_are_argparse_errors(argv: list[str], tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["sim", "--airframe", HEXA_YAML, "--scenario", "hover", "--out", str(tmp_path / "x.tlog"),
+              *argv])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "error: argument" in err.strip().splitlines()[-1]
+
+
+def _dataset(out: Path, *extra: str, seeds: str = "0:2") -> int:
+    return main(["sim", "dataset", "--airframe", HEXA_YAML, "--scenarios", "hover", f"--seeds={seeds}",
+                 "--out", str(out), "--duration", "1", *extra])
+
+
+@pytest.mark.parametrize(("seeds", "needles"), [
+    ("5:2", ["'5:2'", "expected A < B"]),
+    ("abc", ["'abc'", "A:B or a comma-separated list"]),
+    ("-3:2", ["non-negative"]),
+    ("1,-2", ["non-negative"]),
+    ("0:1000000000", ["at most 100000"]),
+    ("1,4,1", ["seed 1 is given twice"]),
+    (" , ", ["at least one seed"]),
+    ("0:", ["A:B or a comma-separated list"]),
+])
+def test_cli_dataset_refuses_bad_seeds(seeds: str, needles: list[str], tmp_path: Path,
+                                       capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "ds"
+    _one_error_line(_dataset(out, seeds=seeds), capsys, "--seeds", *needles)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(("extra", "needles"), [
+    (["--jobs", "0"], ["jobs=0", "1 to 256"]),
+    (["--jobs", "100000"], ["jobs=100000"]),
+    (["--duration", "-2"], ["duration_s=-2.0"]),
+    (["--duration", "1e7"], ["1 to 3600 seconds"]),
+    (["--rate", "1e7"], ["rate_hz=10000000.0"]),
+    (["--scenarios", ","], ["--scenarios ','", "at least one scenario"]),
+    (["--scenarios", "hover,hover"], ["given twice"]),
+    (["--scenarios", "hover,gust"], ["unknown scenario part 'gust'"]),
+    (["--scenarios", "move"], ["at least 4 s"]),
+])
+def test_cli_dataset_refuses_bad_options_before_creating_the_folder(
+        extra: list[str], needles: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "ds"
+    _one_error_line(_dataset(out, *extra), capsys, *needles)
+    assert not out.exists()
+
+
+def test_cli_dataset_refuses_an_out_that_is_a_file_or_under_one(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    existing = tmp_path / "existing_file.tlog"
+    existing.write_bytes(b"keep")
+    _one_error_line(_dataset(existing), capsys, str(existing), "is not a folder")
+    _one_error_line(_dataset(existing / "sub"), capsys, "cannot create")
+    assert existing.read_bytes() == b"keep"
+    with pytest.raises(DatasetError, match="is not a folder"):
+        write_dataset(existing, HEXA, ["hover"], [0], duration_s=1.0)
+
+
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_cli_dataset_reports_a_file_it_cannot_write_from_any_process(
+        jobs: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "ds"
+    (out / "hover-s00001.npz").mkdir(parents=True)  # a folder where the scenario file goes
+    code = _dataset(out, "--overwrite", "--jobs", jobs, seeds="0:3")
+    _one_error_line(code, capsys, "hover-s00001.npz", "cannot write", only=False)

@@ -12,11 +12,14 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 from typing import Any
 
-from companion.errors import ScenarioError
+from companion.errors import ScenarioError, TlogError
 
-__all__ = ["parse_seeds", "register"]
+__all__ = ["MAX_SEEDS", "check_out_file", "parse_seeds", "register"]
+
+MAX_SEEDS = 100_000
 
 
 def register(subparsers: argparse._SubParsersAction[Any]) -> None:
@@ -48,18 +51,56 @@ def register(subparsers: argparse._SubParsersAction[Any]) -> None:
 
 
 def parse_seeds(text: str) -> list[int]:
-    """``"0:100"`` → 0..99, ``"3"`` → [3], ``"1,4,9"`` → [1, 4, 9]."""
+    """``"0:100"`` → 0..99, ``"3"`` → [3], ``"1,4,9"`` → [1, 4, 9].
+
+    :class:`ScenarioError` for anything else: not integers, a negative seed, an empty range
+    (``5:2``), a seed given twice, more than :data:`MAX_SEEDS` seeds.
+    """
+    what = f"--seeds {text!r}"
     try:
         if ":" in text:
             a, b = text.split(":", 1)
-            seeds = list(range(int(a), int(b)))
-        else:
-            seeds = [int(x) for x in text.split(",") if x.strip()]
+            lo, hi = int(a), int(b)
+            if lo < 0:
+                raise ScenarioError(f"{what}: expected non-negative seeds")
+            if hi <= lo:
+                raise ScenarioError(f"{what}: A:B means A to B−1; expected A < B")
+            if hi - lo > MAX_SEEDS:
+                raise ScenarioError(f"{what}: {hi - lo} seeds; expected at most {MAX_SEEDS}")
+            return list(range(lo, hi))
+        seeds = [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise ScenarioError(f"--seeds {text!r}: expected A:B or a comma-separated list of integers") from None
-    if not seeds or min(seeds) < 0:
-        raise ScenarioError(f"--seeds {text!r}: expected at least one non-negative seed")
+        raise ScenarioError(f"{what}: expected A:B or a comma-separated list of integers") from None
+    if not seeds:
+        raise ScenarioError(f"{what}: expected at least one seed")
+    if min(seeds) < 0:
+        raise ScenarioError(f"{what}: expected non-negative seeds")
+    if len(seeds) > MAX_SEEDS:
+        raise ScenarioError(f"{what}: {len(seeds)} seeds; expected at most {MAX_SEEDS}")
+    seen: set[int] = set()
+    for x in seeds:
+        if x in seen:
+            raise ScenarioError(f"{what}: seed {x} is given twice; expected each seed once")
+        seen.add(x)
     return seeds
+
+
+def check_out_file(path: str) -> None:
+    """Refuse, before anything is simulated, a ``--out`` log that could not be written:
+    a folder, a missing or non-folder parent, a side file path that is a folder."""
+    p = Path(path)
+    if p.is_dir():
+        raise TlogError(p, "is a folder; expected the path of a .tlog file to write")
+    parent = p.parent
+    if not parent.exists():
+        raise TlogError(p, f"the folder {str(parent)!r} does not exist")
+    if not parent.is_dir():
+        raise TlogError(p, f"{str(parent)!r} is not a folder")
+    from companion.sim.tlogfile import side_file
+
+    side = side_file(p)
+    if side.is_dir():
+        raise TlogError(side, "is a folder; expected the path of the side file to write")
 
 
 def _common(p: argparse.ArgumentParser, *, required: bool) -> None:
@@ -76,6 +117,7 @@ def _cmd_tlog(args: argparse.Namespace) -> int:
     missing = [f"--{k}" for k in ("airframe", "scenario", "out") if getattr(args, k) is None]
     if missing:
         args.sim_parser.error(f"the following arguments are required: {', '.join(missing)}")
+    check_out_file(args.out)
     profile = load_profile(args.airframe)
     result = simulate(profile, args.scenario, args.seed, duration_s=args.duration, rate_hz=args.rate,
                       count=args.count, wind_m_s=args.wind)
@@ -91,9 +133,11 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
     from companion.profile import load_profile
     from companion.sim.dataset import write_dataset
 
-    profile = load_profile(args.airframe)
     scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
+    if not scenarios:
+        raise ScenarioError(f"--scenarios {args.scenarios!r}: expected at least one scenario name")
     seeds = parse_seeds(args.seeds)
+    profile = load_profile(args.airframe)
     total = len(scenarios) * len(seeds)
     step = max(1, total // 20)
 

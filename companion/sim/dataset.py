@@ -41,19 +41,21 @@ from __future__ import annotations
 
 import hashlib
 import json
+import numbers
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from companion.errors import DatasetError
+from companion.errors import DatasetError, ScenarioError
 from companion.messages import Message
 from companion.profile import Profile
-from companion.sim.scenarios import SimResult, parse_scenario, simulate
+from companion.sim.scenarios import SimResult, check_options, simulate
 from companion.sim.sensors import STREAMS, Stream, messages_from_streams
 
 __all__ = [
@@ -72,6 +74,7 @@ __all__ = [
 
 FORMAT = "companion-sim-dataset"
 FORMAT_VERSION = 1
+MAX_JOBS = 256
 
 
 @dataclass(frozen=True, slots=True)
@@ -194,28 +197,44 @@ def write_dataset(
 ) -> Manifest:
     """Simulate every (scenario, seed) on ``profile`` into the folder ``out``.
 
-    The folder is created; an existing non-empty one is refused unless ``overwrite``.
+    The folder is created; an existing non-empty one is refused unless ``overwrite``, and so
+    is a path that exists but is not a folder (:class:`DatasetError`). Every scenario and
+    option is checked before the folder is touched (:class:`ScenarioError`: an unknown
+    scenario, a bad duration or rate, a negative seed, a (scenario, seed) given twice, no
+    scenario or no seed at all, ``jobs`` not 1 to :data:`MAX_JOBS`).
     ``jobs`` > 1 runs scenarios in that many processes (the result does not depend on it).
     ``progress(done, total)`` is called after each scenario.
     """
-    for s in scenarios:
-        parse_scenario(s)
+    work = _plan(scenarios, seeds, duration_s, rate_hz, jobs)
     folder = Path(out)
-    if folder.exists() and any(folder.iterdir()) and not overwrite:
-        raise DatasetError(folder, "exists and is not empty; expected a new folder (or overwrite)")
     try:
+        if folder.exists():
+            if not folder.is_dir():
+                raise DatasetError(folder, "exists and is not a folder; expected a new or empty folder")
+            if not overwrite and any(folder.iterdir()):
+                raise DatasetError(folder, "exists and is not empty; expected a new folder (or overwrite)")
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DatasetError(folder, f"cannot create: {exc.strerror or exc}") from exc
-    work = [(s, int(seed)) for s in scenarios for seed in seeds]
     args = [(profile, s, seed, duration_s, rate_hz, str(folder)) for s, seed in work]
     described: list[dict[str, Any]] = []
     if jobs > 1 and len(args) > 1:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            for i, d in enumerate(pool.map(_one, args)):
+        pool = ProcessPoolExecutor(max_workers=min(jobs, len(args)))
+        try:
+            for i, d in enumerate(pool.map(_one_in_pool, args)):
                 described.append(d)
                 if progress is not None:
                     progress(i + 1, len(args))
+        except _PoolError as exc:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise exc.error() from None
+        except BrokenProcessPool as exc:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise DatasetError(folder, f"a worker process ended abruptly (out of memory?): {exc}") from exc
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        pool.shutdown(wait=True)
     else:
         for i, a in enumerate(args):
             described.append(_one(a))
@@ -239,6 +258,55 @@ def write_dataset(
     except OSError as exc:
         raise DatasetError(path, f"cannot write: {exc.strerror or exc}") from exc
     return read_manifest(folder)
+
+
+def _plan(scenarios: Sequence[str], seeds: Sequence[int], duration_s: float, rate_hz: float,
+          jobs: int) -> list[tuple[str, int]]:
+    """The (scenario, seed) runs of a dataset, every option checked (:class:`ScenarioError`)."""
+    if isinstance(scenarios, str):
+        raise ScenarioError(f"scenarios={scenarios!r}: expected a list of scenario names, not one string")
+    if len(scenarios) == 0:
+        raise ScenarioError("no scenarios: expected at least one scenario name")
+    if len(seeds) == 0:
+        raise ScenarioError("no seeds: expected at least one seed")
+    if isinstance(jobs, bool) or not isinstance(jobs, numbers.Integral) or not 1 <= jobs <= MAX_JOBS:
+        raise ScenarioError(f"jobs={jobs!r}: expected 1 to {MAX_JOBS} processes")
+    for s in dict.fromkeys(scenarios):
+        check_options(s, 0, duration_s=duration_s, rate_hz=rate_hz)
+    for seed in dict.fromkeys(seeds):
+        check_options(scenarios[0], seed, duration_s=duration_s, rate_hz=rate_hz)
+    work = [(s, int(seed)) for s in scenarios for seed in seeds]
+    files: dict[str, tuple[str, int]] = {}
+    for s, seed in work:
+        name = entry_file(s, seed)
+        if name in files:
+            raise ScenarioError(f"scenario {s!r} with seed {seed} is given twice (file {name}); "
+                                "expected each scenario and each seed once")
+        files[name] = (s, seed)
+    return work
+
+
+class _PoolError(Exception):
+    """A :class:`DatasetError` or :class:`ScenarioError` of a worker process, in a form that
+    pickles (``DatasetError(path, reason)`` does not survive the trip back by itself)."""
+
+    def __init__(self, kind: str, path: str, reason: str) -> None:
+        super().__init__(kind, path, reason)
+        self.kind, self.path, self.reason = kind, path, reason
+
+    def error(self) -> DatasetError | ScenarioError:
+        if self.kind == "dataset":
+            return DatasetError(self.path, self.reason)
+        return ScenarioError(self.reason)
+
+
+def _one_in_pool(a: tuple[Profile, str, int, float, float, str]) -> dict[str, Any]:
+    try:
+        return _one(a)
+    except DatasetError as exc:
+        raise _PoolError("dataset", exc.path, exc.reason) from None
+    except ScenarioError as exc:
+        raise _PoolError("scenario", "", str(exc)) from None
 
 
 def _one(a: tuple[Profile, str, int, float, float, str]) -> dict[str, Any]:

@@ -22,6 +22,7 @@ out) that is simulated and left out of the result.
 from __future__ import annotations
 
 import math
+import numbers
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -49,9 +50,14 @@ Array = NDArray[np.float64]
 
 __all__ = [
     "INTERACTIONS",
+    "MAX_DURATION_S",
+    "MAX_STEPS",
+    "MAX_WIND_M_S",
+    "MIN_DURATION_S",
     "SCENARIOS",
     "Interaction",
     "SimResult",
+    "check_options",
     "parse_scenario",
     "simulate",
 ]
@@ -74,6 +80,15 @@ _HOVER_AFTER_S = 3.0
 _BETWEEN_S = 3.0
 _WARMUP_S = 1.0  # the vehicle settles into the ambient air before time 0
 _WIND_WARMUP_S = 10.0  # and the position hold trims out the mean wind
+_MOVE_MIN_S = 4.0  # "move" starts the reference moving 1 to 3 s in
+
+MIN_DURATION_S = 1.0
+MAX_DURATION_S = 3600.0
+MIN_RATE_HZ = 100.0
+MAX_RATE_HZ = 100_000.0
+#: duration × rate: the simulation keeps roughly 2.5 kB per step (3.6 M steps: about 9 GB)
+MAX_STEPS = 3_600_000
+MAX_WIND_M_S = 15.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -186,6 +201,75 @@ def parse_scenario(name: str) -> tuple[str, ...]:
     return parts
 
 
+def check_options(
+    scenario: str,
+    seed: int,
+    *,
+    duration_s: float = 20.0,
+    rate_hz: float = 1000.0,
+    count: int = 1,
+    wind_m_s: float | None = None,
+) -> tuple[str, ...]:
+    """Check a scenario and the options of :func:`simulate` before anything is simulated.
+
+    Returns the scenario's parts; raises :class:`ScenarioError` naming the option and what is
+    expected: ``duration_s`` from :data:`MIN_DURATION_S` to :data:`MAX_DURATION_S` (4 s at
+    least with ``move``), ``rate_hz`` from 100 to 100000 Hz, at most :data:`MAX_STEPS` steps
+    (duration × rate), a non-negative integer ``seed``, ``count`` 1 or more for a scenario with
+    an interaction (room for them all: 3 s of hover before, after and between) and exactly 1
+    without one, ``wind_m_s`` only with ``wind`` and from 0 to :data:`MAX_WIND_M_S`.
+    """
+    parts = parse_scenario(scenario)
+    if not (_is_real(duration_s) and MIN_DURATION_S <= duration_s <= MAX_DURATION_S):
+        raise ScenarioError(f"duration_s={duration_s!r}: expected {MIN_DURATION_S:g} to "
+                            f"{MAX_DURATION_S:g} seconds")
+    if not (_is_real(rate_hz) and MIN_RATE_HZ <= rate_hz <= MAX_RATE_HZ):
+        raise ScenarioError(f"rate_hz={rate_hz!r}: expected {MIN_RATE_HZ:g} to {MAX_RATE_HZ:g} Hz")
+    steps = round(duration_s * rate_hz)
+    if steps > MAX_STEPS:
+        raise ScenarioError(
+            f"duration_s={duration_s:g} at rate_hz={rate_hz:g} is {steps} steps; expected at most "
+            f"{MAX_STEPS} (e.g. {MAX_STEPS / 1000.0:g} s at 1000 Hz): shorten the scenario or lower the rate")
+    if not (_is_int(seed) and seed >= 0):
+        raise ScenarioError(f"seed={seed!r}: expected a non-negative integer")
+    kind = next((p for p in parts if p in INTERACTIONS), None)
+    if not _is_int(count):
+        raise ScenarioError(f"count={count!r}: expected an integer")
+    if kind is None:
+        if count != 1:
+            raise ScenarioError(f"count={count}: scenario {scenario!r} has no interaction "
+                                f"({', '.join(INTERACTIONS)}) to repeat; expected 1")
+    elif count < 1:
+        raise ScenarioError(f"count={count}: expected at least one interaction")
+    else:
+        need = _HOVER_BEFORE_S + _HOVER_AFTER_S + _BETWEEN_S * (count - 1)
+        if need > duration_s:
+            raise ScenarioError(
+                f"scenario {scenario!r}: {duration_s:g} s is too short for {count} interaction(s) "
+                f"with 3 s of hover before, after and between; expected more than {need:.0f} s")
+    if wind_m_s is not None:
+        if "wind" not in parts:
+            raise ScenarioError(f"wind_m_s={wind_m_s!r}: scenario {scenario!r} has no wind; "
+                                "expected a scenario with a 'wind' part (e.g. sdp+wind)")
+        if not (_is_real(wind_m_s) and 0.0 <= wind_m_s <= MAX_WIND_M_S):
+            raise ScenarioError(f"wind_m_s={wind_m_s!r}: expected a mean wind of 0 to "
+                                f"{MAX_WIND_M_S:g} m/s")
+    if "move" in parts and duration_s < _MOVE_MIN_S:
+        raise ScenarioError(f"scenario {scenario!r}: duration_s={duration_s:g} is too short for "
+                            f"'move'; expected at least {_MOVE_MIN_S:g} s")
+    return parts
+
+
+def _is_real(x: object) -> bool:
+    """A finite real number (not a bool)."""
+    return isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _is_int(x: object) -> bool:
+    """An integer (Python or NumPy, not a bool)."""
+    return isinstance(x, numbers.Integral) and not isinstance(x, bool)
+
+
 def simulate(
     profile: Profile,
     scenario: str,
@@ -213,15 +297,8 @@ def simulate(
     ``ambient_air=False`` turns the still-air turbulence off. ``base``: the profile the people
     are calibrated on (default: the built-in copy of the base's loops).
     """
-    parts = parse_scenario(scenario)
-    if not (math.isfinite(duration_s) and duration_s > 0.0):
-        raise ScenarioError(f"duration_s={duration_s}: expected a positive number of seconds")
-    if not (math.isfinite(rate_hz) and 100.0 <= rate_hz <= 100_000.0):
-        raise ScenarioError(f"rate_hz={rate_hz}: expected 100 to 100000 Hz")
-    if seed < 0:
-        raise ScenarioError(f"seed={seed}: expected a non-negative integer")
-    if count < 1:
-        raise ScenarioError(f"count={count}: expected at least one interaction")
+    parts = check_options(scenario, seed, duration_s=duration_s, rate_hz=rate_hz, count=count,
+                          wind_m_s=wind_m_s)
     vcfg = vehicle if vehicle is not None else VehicleConfig()
     pcfg = people if people is not None else PeopleConfig()
     if base is not None:
@@ -274,6 +351,10 @@ def simulate(
                       contacts=tuple(contacts), u_noise=u_noise)
     truth = simulate_vehicle(profile, forcing, rate_hz=rate_hz, linear=linear, config=vcfg,
                              motor_trim=trim, discard=warm)
+    if not all(np.all(np.isfinite(x)) for x in (truth.pos_ned, truth.vel_ned, truth.euler, truth.u,
+                                                  truth.motors)):
+        raise ScenarioError(f"scenario {scenario!r}, seed {seed}: the simulated vehicle diverged "
+                            "(non-finite state); expected milder options")
 
     label = np.zeros(n, dtype=np.uint8)
     for c in contacts:
