@@ -131,19 +131,13 @@ class FeaturePipeline:
             edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
             for a, b in zip(edges[::2], edges[1::2], strict=True):
                 if a > 0 or not self._armed[name]:
-                    x0 = [float(x[a, 0])] + [0.0] * (x.shape[1] - 1)
-                    self._reset_one(name, x0)
+                    self.transform.restart(name, [float(x[a, 0])])
                 y[a:b] = self.transform.run(name, x[a:b]) + base
                 self._armed[name] = True
             if len(batch) and not finite[-1]:
                 self._armed[name] = False
             tid[name] = y
         return FeatureBatch(batch.time_us, phys, tid, batch.segment_start)
-
-    def _reset_one(self, name: str, x0: list[float]) -> None:
-        spec = FEATURES[name]
-        x0 = [x0[0] - spec.offset, *x0[1:]]
-        self.transform.filters[name].reset(x0)
 
 
 def _slice(batch: AlignedBatch, a: int, b: int) -> AlignedBatch:

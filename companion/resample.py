@@ -217,12 +217,11 @@ class Aligner:
         return False
 
     def _reboot(self, stream: str, t: float) -> None:
-        first = self._back[stream]
+        """Start again on the new clock: the first sample seen on it (held back) is dropped,
+        the second (``t``) starts the stream."""
         self.stats.reboots += 1
         self.events.append(AlignerEvent("reboot", stream, t, f"{stream} clock went back to {t/1e6:.3f} s"))
         self._reset_clock()
-        # the first sample on the new clock (``first``) is dropped, the second starts the stream
-        del first
 
     # ----------------------------------------------------------------- output
 

@@ -118,10 +118,12 @@ def loop_ratio(air: Loop, base: Loop, variant: Variant, *, pade_order: int = 2) 
 
 
 def controller_ratio(air: Loop, base: Loop) -> TransferFunction:
-    """(K_cb + K_db s)/(K_ca + K_da s): the controller outputs for the same error."""
+    """(K_cb + K_db s)/(K_ca + K_da s): the controller outputs for the same error.
+
+    Biproper because profiles require K_d > 0 (the loops are PD loops).
+    """
     return TransferFunction(num=np.array([base.K_d, base.K_c]) / air.K_d,
-                            den=np.array([air.K_d, air.K_c]) / air.K_d) if air.K_d > 0 else \
-        TransferFunction(num=np.array([base.K_d, base.K_c]) / air.K_c, den=np.array([1.0]))
+                            den=np.array([air.K_d, air.K_c]) / air.K_d)
 
 
 # --------------------------------------------------------------------------------------------
@@ -338,11 +340,18 @@ class TidTransform:
 
     def reset(self, initial: Mapping[str, Sequence[float]] | None = None) -> None:
         """Restart every filter, at rest or at the steady state of ``initial`` inputs."""
-        for name, f in self.filters.items():
-            spec = FEATURES[name]
-            x0 = None if initial is None or name not in initial else \
-                [v - (spec.offset if i == 0 else 0.0) for i, v in enumerate(initial[name])]
-            f.reset(x0)
+        for name in self.filters:
+            self.restart(name, None if initial is None else initial.get(name))
+
+    def restart(self, feature: str, x0: Sequence[float] | None = None) -> None:
+        """Restart one feature's filter at rest, or at the steady state of the feature held at
+        ``x0[0]`` (its derivatives at zero, whatever ``x0`` says of them)."""
+        f = self.filters[feature]
+        self._restart[feature] = False
+        if x0 is None:
+            f.reset()
+            return
+        f.reset([x0[0] - FEATURES[feature].offset, *([0.0] * (f.n_inputs - 1))])
 
     def step(self, feature: str, x: Sequence[float]) -> float:
         """Transform one sample of one feature; ``x`` is the feature then its derivatives.
@@ -356,8 +365,7 @@ class TidTransform:
             self._restart[feature] = True
             return math.nan
         if self._restart.get(feature, False):
-            self._restart[feature] = False
-            f.reset([x[0] - spec.offset, *([0.0] * (len(x) - 1))])
+            self.restart(feature, x)
         if f.identity:
             return float(x[0])
         if spec.offset:
