@@ -1,0 +1,174 @@
+"""The streaming detector: TID features → detector steps → LSTM → decision.
+
+Per model (its card says how):
+
+1. **Steps.** The model's features, in the card's order, are taken from each
+   :class:`~companion.pipeline.FeatureBatch` and averaged in blocks of ``decimation`` TID samples
+   (1 kHz TID → 100 Hz steps for the shipped models: the interactions live below 5 Hz, and a
+   block mean is the anti-alias filter). :class:`Steps` does this, and training uses the same
+   class, so the network sees the same numbers in training and in service.
+2. **Reset.** A telemetry gap (a new segment) or a sample with a missing feature (before hover
+   is latched, a stream missing) ends the run: the LSTM state and the block are reset, and the
+   detector starts again at the next complete sample. The service also calls :meth:`reset` when
+   hover is declared (paper §4).
+3. **Network and decision.** Normalised steps go through :class:`~companion.lstm.StreamingLstm`
+   in chunks; :class:`~companion.decision.Decision` turns P into detections.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.decision import Decision
+from companion.lstm import StreamingLstm
+from companion.model import Model
+from companion.pipeline import FeatureBatch
+
+Array = NDArray[np.float64]
+
+__all__ = ["Detection", "Detector", "Segment", "Steps"]
+
+
+@dataclass(frozen=True, slots=True)
+class Segment:
+    """Consecutive detector steps; ``start`` true when the state must be reset before them."""
+
+    time_us: Array  # the time of the last TID sample of each block
+    x: Array  # (n, features): block means
+    start: bool
+
+
+@dataclass
+class Steps:
+    """Block means of ``decimation`` consecutive complete TID samples, in segments."""
+
+    features: tuple[str, ...]
+    decimation: int
+    _acc: Array = field(init=False)
+    _count: int = field(default=0, init=False)
+    _fresh: bool = field(default=True, init=False)
+
+    def __post_init__(self) -> None:
+        if self.decimation < 1:
+            raise ValueError(f"decimation={self.decimation}: expected at least 1")
+        self._acc = np.zeros(len(self.features))
+
+    def reset(self) -> None:
+        self._acc[:] = 0.0
+        self._count = 0
+        self._fresh = True
+
+    def push(self, batch: FeatureBatch) -> list[Segment]:
+        return self.push_arrays(batch.time_us, np.column_stack([batch.tid[f] for f in self.features])
+                                if len(batch) else np.zeros((0, len(self.features))), batch.segment_start)
+
+    def push_arrays(self, time_us: Array, x: Array, segment_start: bool = False) -> list[Segment]:
+        """``x`` (n, features) at the TID rate; returns the completed steps, in segments."""
+        if segment_start:
+            self.reset()
+        out: list[Segment] = []
+        n = x.shape[0]
+        if n == 0:
+            return out
+        finite = np.all(np.isfinite(x), axis=1)
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
+        for a, b in zip(edges[::2], edges[1::2], strict=True):
+            if a > 0:
+                self.reset()  # incomplete samples before this run ended the previous one
+            seg = self._blocks(time_us[a:b], x[a:b])
+            if seg is not None:
+                out.append(seg)
+        if not finite[-1]:
+            self.reset()
+        if len(edges) == 0:
+            self.reset()
+        return out
+
+    def _blocks(self, t: Array, x: Array) -> Segment | None:
+        k = self.decimation
+        start = self._fresh
+        # complete the block in progress
+        need = k - self._count
+        head = min(need, x.shape[0])
+        times: list[float] = []
+        rows: list[Array] = []
+        if head:
+            self._acc += x[:head].sum(axis=0)
+            self._count += head
+            if self._count == k:
+                times.append(float(t[head - 1]))
+                rows.append(self._acc / k)
+                self._acc = np.zeros_like(self._acc)
+                self._count = 0
+        rest_t, rest = t[head:], x[head:]
+        m = rest.shape[0] // k
+        if m:
+            rows.extend(rest[:m * k].reshape(m, k, -1).mean(axis=1))
+            times.extend(rest_t[k - 1:m * k:k].tolist())
+        tail = rest[m * k:]
+        if tail.shape[0]:
+            self._acc += tail.sum(axis=0)
+            self._count += tail.shape[0]
+        if not rows:
+            return None
+        self._fresh = False
+        return Segment(np.asarray(times, dtype=np.float64), np.vstack(rows), start)
+
+
+@dataclass(frozen=True, slots=True)
+class Detection:
+    """The decision fired at ``time_us`` (autopilot time of the last TID sample used)."""
+
+    time_us: float
+    p: float
+
+
+class Detector:
+    """One model, streaming: :meth:`push` each FeatureBatch, get the detections it completes.
+
+    ``threshold`` and ``persistence_s`` override the card's decision rule.
+    """
+
+    def __init__(self, model: Model, *, threshold: float | None = None,
+                 persistence_s: float | None = None) -> None:
+        c = model.card
+        self.model = model
+        self.steps = Steps(c.features, c.decimation)
+        self.lstm = StreamingLstm(model.weights)
+        self._mean = np.asarray(c.mean)
+        self._inv_std = 1.0 / np.asarray(c.std)
+        pers = c.persistence_s if persistence_s is None else persistence_s
+        self.decision = Decision(c.threshold if threshold is None else threshold,
+                                 max(1, round(pers * c.rate_hz)))
+        self.last_p = float("nan")
+        self.last_time_us = float("nan")
+
+    def reset(self) -> None:
+        """Forget everything: LSTM state, the block in progress, a decision run in progress."""
+        self.steps.reset()
+        self.lstm.reset()
+        self.decision.reset()
+        self.last_p = float("nan")
+
+    def push(self, batch: FeatureBatch) -> list[Detection]:
+        out: list[Detection] = []
+        for seg in self.steps.push(batch):
+            out.extend(self._run(seg))
+        return out
+
+    def probabilities(self, seg: Segment) -> Array:
+        """P for one segment's steps (resetting the state first when the segment starts)."""
+        if seg.start:
+            self.lstm.reset()
+            self.decision.reset()
+        p: Array = self.lstm.run((seg.x - self._mean) * self._inv_std).astype(np.float64)
+        return p
+
+    def _run(self, seg: Segment) -> list[Detection]:
+        p = self.probabilities(seg)
+        self.last_p = float(p[-1])
+        self.last_time_us = float(seg.time_us[-1])
+        return [Detection(float(seg.time_us[i]), float(p[i])) for i in self.decision.run(p)]

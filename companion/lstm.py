@@ -1,0 +1,124 @@
+"""The detector network's forward pass in numpy: a stateful LSTM stack, one step or a chunk.
+
+The network is the paper's (§4): LSTM layers (200 → 100 units), a dense ReLU layer, one
+sigmoid output. The weights are torch's layout (:class:`torch.nn.LSTM`): per layer
+``weight_ih`` (4H × in), ``weight_hh`` (4H × H) and one bias (``bias_ih + bias_hh``, 4H), the
+gates stacked in torch's order input, forget, cell, output. Per step, with x the input and
+(h, c) the state::
+
+    z = W_ih x + W_hh h + b;   i, f, g, o = σ(z_i), σ(z_f), tanh(z_g), σ(z_o)
+    c ← f c + i g;             h ← o tanh(c)
+
+:meth:`StreamingLstm.run` takes a chunk of samples and does the non-recurrent work (the input
+projections of each layer, the dense layers) as one matrix product per chunk; only
+``W_hh h`` is step by step. Its output is the same as stepping one sample at a time. Pure: no
+torch, no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.floating]
+
+__all__ = ["LayerWeights", "NetworkWeights", "StreamingLstm"]
+
+
+@dataclass(frozen=True, slots=True)
+class LayerWeights:
+    """One LSTM layer in torch's layout (gates i, f, g, o)."""
+
+    weight_ih: Array  # (4H, in)
+    weight_hh: Array  # (4H, H)
+    bias: Array  # (4H,)
+
+    @property
+    def hidden(self) -> int:
+        return int(self.weight_hh.shape[1])
+
+
+@dataclass(frozen=True, slots=True)
+class NetworkWeights:
+    """The whole network: LSTM layers, then a dense ReLU layer, then one sigmoid output."""
+
+    layers: tuple[LayerWeights, ...]
+    dense_weight: Array  # (D, H_last)
+    dense_bias: Array  # (D,)
+    out_weight: Array  # (1, D)
+    out_bias: Array  # (1,)
+
+    @property
+    def n_inputs(self) -> int:
+        return int(self.layers[0].weight_ih.shape[1])
+
+    def astype(self, dtype: type[np.floating] | np.dtype[np.floating]) -> NetworkWeights:
+        def c(a: Array) -> Array:
+            return np.ascontiguousarray(a, dtype=dtype)
+
+        return NetworkWeights(
+            tuple(LayerWeights(c(w.weight_ih), c(w.weight_hh), c(w.bias)) for w in self.layers),
+            c(self.dense_weight), c(self.dense_bias), c(self.out_weight), c(self.out_bias))
+
+
+def _sigmoid(z: Array) -> Array:
+    # tanh form: no overflow warnings for large |z|, same value as 1 / (1 + e^-z)
+    out: Array = 0.5 * (1.0 + np.tanh(0.5 * z))
+    return out
+
+
+class StreamingLstm:
+    """The network with its state carried from call to call; :meth:`reset` zeroes it."""
+
+    def __init__(self, weights: NetworkWeights, dtype: type[np.floating] = np.float32) -> None:
+        self.dtype = np.dtype(dtype)
+        self.w = weights.astype(self.dtype)
+        # transposed copies, so that a chunk (n × in) multiplies from the left
+        self._wih_t = [np.ascontiguousarray(lw.weight_ih.T) for lw in self.w.layers]
+        self._whh_t = [np.ascontiguousarray(lw.weight_hh.T) for lw in self.w.layers]
+        self._dense_t = np.ascontiguousarray(self.w.dense_weight.T)
+        self._out_t = np.ascontiguousarray(self.w.out_weight.T)
+        self.h = [np.zeros(lw.hidden, self.dtype) for lw in self.w.layers]
+        self.c = [np.zeros(lw.hidden, self.dtype) for lw in self.w.layers]
+
+    @property
+    def n_inputs(self) -> int:
+        return self.w.n_inputs
+
+    def reset(self) -> None:
+        """Zero the state (the paper resets it when the drone hovers, waiting)."""
+        for h, c in zip(self.h, self.c, strict=True):
+            h.fill(0.0)
+            c.fill(0.0)
+
+    def step(self, x: Array) -> float:
+        """One sample (``n_inputs`` values) in, the probability out."""
+        return float(self.run(np.asarray(x, self.dtype).reshape(1, -1))[0])
+
+    def run(self, x: Array) -> Array:
+        """A chunk of samples (n × ``n_inputs``) in order; one probability per sample."""
+        seq = np.asarray(x, self.dtype)
+        if seq.ndim != 2 or seq.shape[1] != self.n_inputs:
+            raise ValueError(f"expected samples of shape (n, {self.n_inputs}), got {seq.shape}")
+        for layer, (lw, wih_t, whh_t) in enumerate(zip(self.w.layers, self._wih_t, self._whh_t,
+                                                       strict=True)):
+            hidden = lw.hidden
+            zx = seq @ wih_t + lw.bias  # (n, 4H): the input projection of the whole chunk
+            out = np.empty((seq.shape[0], hidden), self.dtype)
+            h, c = self.h[layer], self.c[layer]
+            for k in range(seq.shape[0]):
+                z = zx[k] + h @ whh_t
+                i = _sigmoid(z[:hidden])
+                f = _sigmoid(z[hidden:2 * hidden])
+                g = np.tanh(z[2 * hidden:3 * hidden])
+                o = _sigmoid(z[3 * hidden:])
+                c = f * c + i * g
+                h = o * np.tanh(c)
+                out[k] = h
+            self.h[layer], self.c[layer] = h, c
+            seq = out
+        dense = np.maximum(seq @ self._dense_t + self.w.dense_bias, 0.0)
+        p: Array = _sigmoid(dense @ self._out_t + self.w.out_bias)[:, 0]
+        return p

@@ -1,0 +1,146 @@
+"""The streaming detector: numpy LSTM against torch, chunks against steps, block means, resets."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.detector import Detector, Steps
+from companion.lstm import StreamingLstm
+from companion.model import Architecture, ModelCard, save_model, tid_signature
+from companion.pipeline import FeatureBatch
+from companion.profile import load_profile
+
+torch = pytest.importorskip("torch")
+
+from companion.train.net import Net  # noqa: E402  (needs torch)
+
+BASE = load_profile(Path(__file__).resolve().parent.parent / "airframes" / "qdrone-base.yaml")
+
+
+def _net(n_in: int, arch: Architecture, seed: int = 0) -> Net:
+    torch.manual_seed(seed)
+    net = Net(n_in, arch)
+    with torch.no_grad():  # larger than the default init, so that the gates saturate sometimes
+        for p in net.parameters():
+            p.mul_(2.0)
+    return net.eval()
+
+
+def _torch_p(net: Net, x: np.ndarray) -> np.ndarray:
+    with torch.no_grad():
+        return torch.sigmoid(net(torch.from_numpy(x[None].astype(np.float32))))[0].numpy()
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_numpy_step_equals_the_torch_whole_sequence_forward_pass(dtype: type) -> None:
+    arch = Architecture((200, 100), 50, 0.2)  # the paper's network
+    net = _net(3, arch)
+    x = np.random.default_rng(1).normal(0.0, 1.5, (600, 3))
+    want = _torch_p(net, x)
+    lstm = StreamingLstm(net.export(), dtype=dtype)
+    got = np.array([lstm.step(row) for row in x])
+    assert np.max(np.abs(got - want)) < 1e-5
+    assert want.std() > 0.01  # the output moves: the comparison is not between constants
+
+
+def test_chunks_of_any_size_give_the_same_probabilities_as_single_steps() -> None:
+    net = _net(7, Architecture((16, 8), 5, 0.0), seed=3)
+    x = np.random.default_rng(2).normal(0.0, 1.0, (257, 7))
+    one = StreamingLstm(net.export(), dtype=np.float64)
+    steps = np.array([one.step(r) for r in x])
+    chunked = StreamingLstm(net.export(), dtype=np.float64)
+    cuts = [0, 1, 5, 64, 65, 200, 257]
+    got = np.concatenate([chunked.run(x[a:b]) for a, b in itertools.pairwise(cuts)])
+    assert np.allclose(got, steps, atol=1e-12)
+
+
+def test_reset_starts_again_from_zero_state() -> None:
+    net = _net(3, Architecture((8,), 4, 0.0))
+    lstm = StreamingLstm(net.export(), dtype=np.float64)
+    x = np.random.default_rng(4).normal(size=(50, 3))
+    first = lstm.run(x)
+    second = lstm.run(x)
+    assert not np.allclose(first, second)  # the state carried over
+    lstm.reset()
+    assert np.allclose(lstm.run(x), first)
+
+
+def test_a_sample_of_the_wrong_width_is_refused() -> None:
+    lstm = StreamingLstm(_net(3, Architecture((4,), 2, 0.0)).export())
+    with pytest.raises(ValueError, match=r"\(n, 3\)"):
+        lstm.run(np.zeros((5, 2)))
+
+
+def test_steps_are_block_means_however_the_samples_are_batched() -> None:
+    rng = np.random.default_rng(5)
+    t = np.arange(1000) * 1000.0
+    x = rng.normal(size=(1000, 2))
+    whole = Steps(("a", "b"), 10).push_arrays(t, x, True)
+    assert len(whole) == 1 and whole[0].start
+    assert np.allclose(whole[0].x, x.reshape(100, 10, 2).mean(axis=1))
+    assert np.array_equal(whole[0].time_us, t[9::10])
+    s = Steps(("a", "b"), 10)
+    parts = []
+    for a, b in ((0, 3), (3, 17), (17, 18), (18, 555), (555, 1000)):
+        parts.extend(s.push_arrays(t[a:b], x[a:b], a == 0))
+    assert parts[0].start and not any(p.start for p in parts[1:])
+    assert np.allclose(np.vstack([p.x for p in parts]), whole[0].x)
+
+
+def test_a_missing_feature_ends_the_run_and_the_next_run_starts_fresh() -> None:
+    t = np.arange(100) * 1000.0
+    x = np.ones((100, 1))
+    x[33, 0] = np.nan
+    segs = Steps(("a",), 10).push_arrays(t, x, True)
+    # 0..32: three blocks, the partial fourth dropped; 34..99: six blocks, a new start
+    assert [len(s.x) for s in segs] == [3, 6]
+    assert segs[0].start and segs[1].start
+    assert segs[1].time_us[0] == t[43]
+
+
+def _model(tmp_path: Path, net: Net, features: tuple[str, ...]):  # type: ignore[no-untyped-def]
+    card = ModelCard(isp="sdp", features=features, tid_rate_hz=1000.0, tid_base=BASE.name,
+                     tid_hash=tid_signature(BASE, 1000.0), tid_variants={}, rate_hz=100.0,
+                     architecture=net.arch, mean=(0.0,) * len(features), std=(1.0,) * len(features),
+                     threshold=0.5, persistence_s=0.05, weights_sha256="0" * 64)
+    return save_model(tmp_path / "m", card, net.export())
+
+
+def test_the_detector_runs_batches_as_they_come_and_resets_on_a_gap(tmp_path: Path) -> None:
+    feats = ("e_z", "acc_norm", "tilt")
+    net = _net(3, Architecture((8,), 4, 0.0), seed=7)
+    model = _model(tmp_path, net, feats)
+    rng = np.random.default_rng(8)
+    n = 2000
+    t = 1e6 + np.arange(n) * 1000.0
+    vals = {f: rng.normal(size=n) for f in feats}
+
+    def batch(a: int, b: int, start: bool) -> FeatureBatch:
+        return FeatureBatch(t[a:b], {}, {f: v[a:b] for f, v in vals.items()}, start)
+
+    det = Detector(model)
+    probs = []
+    for a in range(0, n, 37):
+        det.push(batch(a, min(n, a + 37), a == 0))
+        probs.append(det.last_p)
+    # the same steps through torch, whole sequence
+    xs = np.column_stack([vals[f] for f in feats]).reshape(200, 10, 3).mean(axis=1)
+    want = _torch_p(net, xs)
+    assert det.last_p == pytest.approx(float(want[-1]), abs=1e-5)
+    # a gap (new segment) resets: the next run equals a fresh detector's
+    det.push(batch(0, 1000, True))
+    fresh = Detector(model)
+    fresh.push(batch(0, 1000, True))
+    assert det.last_p == pytest.approx(fresh.last_p, abs=1e-7)
+
+
+def test_overrides_of_the_decision_rule_take_effect(tmp_path: Path) -> None:
+    net = _net(3, Architecture((4,), 2, 0.0))
+    model = _model(tmp_path, net, ("e_z", "acc_norm", "tilt"))
+    assert Detector(model).decision.persistence == 5  # 50 ms at 100 Hz
+    d = Detector(model, threshold=0.9, persistence_s=0.2)
+    assert d.decision.threshold == 0.9 and d.decision.persistence == 20
