@@ -147,8 +147,10 @@ class HoverLatch:
                 self.refs = References(
                     z_ned=float(np.mean(self._z)),
                     yaw=float(wrap_pi(np.mean(yaws))),
-                    # no servo stream, or a stale one: yaw_out stays unknown (NaN), never absolute
-                    yaw_out=float(np.mean(out)) if np.all(np.isfinite(out)) else math.nan,
+                    # no servo stream, or a stale one: yaw_out stays unknown (NaN), never absolute;
+                    # a servo stream that starts a little after the others still gives its mean
+                    yaw_out=float(np.mean(out[np.isfinite(out)]))
+                    if np.count_nonzero(np.isfinite(out)) >= len(out) // 2 else math.nan,
                     acc_norm=float(np.mean(self._acc)),
                 )
                 self.declared_at_us = float(batch.time_us[i])
