@@ -97,3 +97,21 @@ def test_hover_latch_declares_after_settle_time_and_latches_mean_altitude() -> N
     i = latch.update(still)
     assert i == n - 1 and latch.hovering
     assert latch.refs.z_ned == pytest.approx(-1.5) and latch.refs.yaw == pytest.approx(0.25)
+
+
+def test_a_servo_stream_that_starts_late_still_gives_the_yaw_output_reference() -> None:
+    rate = 1000.0
+    n = int(BASE.safety.hover_settle_s * rate)
+    b = batch(n=n, z=-1.5, servo1=1600.0, servo4=1600.0)  # motors 1 and 4 spin one way
+    for i in range(1, 5):
+        b.fields[f"servo{i}"][:20] = np.nan  # the first SERVO_OUTPUT_RAW comes 20 ms late
+    latch = HoverLatch(BASE.safety, BASE.motors, rate)
+    assert latch.update(b) == n - 1
+    assert latch.refs.yaw_out == pytest.approx(0.2)
+    # no servo stream at all: the reference stays unknown, never absolute
+    none = batch(n=n, z=-1.5)
+    for i in range(1, 17):
+        none.fields[f"servo{i}"][:] = np.nan
+    latch = HoverLatch(BASE.safety, BASE.motors, rate)
+    latch.update(none)
+    assert math.isnan(latch.refs.yaw_out)
