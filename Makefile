@@ -3,6 +3,8 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# the tests also train tiny detectors: they need the training extra (torch, from the local cache)
+TEST_STAMP := $(VENV)/.installed-train
 
 .PHONY: demo test lint install clean broker
 
@@ -14,12 +16,16 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
+$(TEST_STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install -q -e '.[dev,train]'
+	touch $(STAMP) $(TEST_STAMP)
+
 install: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/companion demo
 
-lint: $(STAMP)
+lint: $(TEST_STAMP)
 	$(BIN)/ruff check companion tests bench
 	$(BIN)/mypy companion
 
@@ -31,7 +37,7 @@ broker:
 	      || echo "warning: could not install mosquitto; MQTT tests will be skipped"; \
 	    else echo "note: mosquitto missing and not root; MQTT tests will be skipped"; fi; }
 
-test: $(STAMP) broker
+test: $(TEST_STAMP) broker
 	$(BIN)/ruff check companion tests bench
 	$(BIN)/mypy companion
 	$(BIN)/python -m pytest

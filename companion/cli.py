@@ -215,6 +215,9 @@ def build_parser() -> argparse.ArgumentParser:
     from companion.sim.cli import register as register_sim
     register_sim(sub)
 
+    from companion.train.cli import register as register_train
+    register_train(sub)
+
     p = sub.add_parser("demo", help="run the service against the built-in simulated autopilot")
     p.add_argument("--airframe", default="f550-hexa",
                    help="a shipped airframe's name or a profile path (default %(default)s)")
@@ -224,7 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    words = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(words)
+    args.argv = words  # what was asked, for the records (a model card's training command)
     try:
         return int(args.func(args))
     except CompanionError as exc:

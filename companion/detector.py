@@ -145,6 +145,8 @@ class Detector:
                                  max(1, round(pers * c.rate_hz)))
         self.last_p = float("nan")
         self.last_time_us = float("nan")
+        #: set to a list to record (step times, P) of every segment (plots, analysis)
+        self.trace: list[tuple[Array, Array]] | None = None
 
     def reset(self) -> None:
         """Forget everything: LSTM state, the block in progress, a decision run in progress."""
@@ -169,6 +171,8 @@ class Detector:
 
     def _run(self, seg: Segment) -> list[Detection]:
         p = self.probabilities(seg)
+        if self.trace is not None:
+            self.trace.append((seg.time_us, p))
         self.last_p = float(p[-1])
         self.last_time_us = float(seg.time_us[-1])
         return [Detection(float(seg.time_us[i]), float(p[i])) for i in self.decision.run(p)]

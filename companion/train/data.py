@@ -1,0 +1,281 @@
+"""Training and evaluation data: scenarios (simulated or real) as detector steps with targets.
+
+A :class:`Recording` is one whole scenario or flight, already through the product's front half
+(simulated MAVLink messages → :class:`~companion.pipeline.FeaturePipeline` → TID, or a real
+flight's CSV → the same features → TID) and through :class:`~companion.detector.Steps`: every
+TID feature at the detector's step rate, the autopilot time of each step, and the labelled
+interactions. Targets and scoring are functions of a recording and an ISP, so one set of
+recordings serves every feature subset and every ISP.
+
+Splits are by whole recording (:func:`split`): a scenario or flight is in one of train,
+validation or test, never cut between them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.detector import Steps
+from companion.errors import DatasetError
+from companion.features import References, compute
+from companion.messages import Received
+from companion.pipeline import FeaturePipeline, concat
+from companion.profile import Profile
+from companion.resample import AlignedBatch
+from companion.tid import FEATURES, TidTransform
+
+Array = NDArray[np.float64]
+
+__all__ = [
+    "ALL_FEATURES",
+    "Interaction",
+    "Recording",
+    "real_flight",
+    "real_flights",
+    "simulate_recordings",
+    "split",
+    "targets",
+]
+
+ALL_FEATURES: tuple[str, ...] = tuple(FEATURES)
+
+
+@dataclass(frozen=True, slots=True)
+class Interaction:
+    """A labelled deliberate interaction, autopilot time in µs; ``pulls`` each pull or turn."""
+
+    kind: str
+    start_us: float
+    end_us: float
+    pulls: tuple[tuple[float, float], ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Recording:
+    """One scenario or flight at the detector's step rate (all TID features, in ALL_FEATURES order)."""
+
+    name: str  # e.g. "f550-hexa/sdp+wind/s00012" or "real/syt-flight2"
+    airframe: str
+    source: str  # "sim" | "real"
+    scenario: str
+    seed: int
+    time_us: Array  # (n,)
+    x: Array  # (n, len(ALL_FEATURES)) float32
+    interactions: tuple[Interaction, ...]
+    disturbances: tuple[str, ...]
+
+    def features(self, names: Sequence[str]) -> Array:
+        idx = [ALL_FEATURES.index(f) for f in names]
+        out: Array = self.x[:, idx]
+        return out
+
+
+def _steps_of(time_us: Array, tid: dict[str, Array], decimation: int) -> tuple[Array, Array]:
+    """The longest complete run of detector steps (the detector restarts at every gap)."""
+    x = np.column_stack([tid[f] for f in ALL_FEATURES])
+    segs = Steps(ALL_FEATURES, decimation).push_arrays(time_us, x, True)
+    runs: list[tuple[Array, Array]] = []
+    for s in segs:
+        if s.start or not runs:
+            runs.append((s.time_us, s.x))
+        else:
+            t0, x0 = runs[-1]
+            runs[-1] = (np.concatenate([t0, s.time_us]), np.vstack([x0, s.x]))
+    if not runs:
+        return np.zeros(0), np.zeros((0, len(ALL_FEATURES)), np.float32)
+    t, xs = max(runs, key=lambda r: len(r[0]))
+    return t, xs.astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# Simulated scenarios
+
+
+@dataclass(frozen=True, slots=True)
+class SimJob:
+    airframe: Profile
+    base: Profile
+    scenario: str
+    seed: int
+    duration_s: float
+    decimation: int
+    transform: bool = True  # False: the airframe's own features (no TID), for the transfer suite
+    people: str = "force"
+
+
+def simulate_one(job: SimJob) -> Recording:
+    from dataclasses import replace as dc_replace
+
+    from companion.sim.people import PeopleConfig
+    from companion.sim.scenarios import simulate
+
+    people = dc_replace(PeopleConfig(), model=job.people)  # type: ignore[arg-type]
+    r = simulate(job.airframe, job.scenario, job.seed, duration_s=job.duration_s, people=people)
+    base = job.base if job.transform else job.airframe
+    pipe = FeaturePipeline(job.airframe, base)
+    fb = concat(pipe.run(Received(1, 1, m) for _, m in r.messages))
+    t, x = _steps_of(fb.time_us, fb.tid, job.decimation)
+    d = r.describe()
+    inter = tuple(
+        Interaction(e["kind"], e["start_ms"] * 1000.0, e["end_ms"] * 1000.0,
+                    tuple((a * 1000.0, b * 1000.0) for a, b in e["pulls_ms"]))
+        for e in d["events"] if "pulls_ms" in e)
+    dist = tuple(e["kind"] for e in d["events"] if "pulls_ms" not in e)
+    tag = "" if job.transform else "(no TID)"
+    return Recording(f"{job.airframe.name}{tag}/{job.scenario}/s{job.seed:05d}", job.airframe.name, "sim",
+                     job.scenario, job.seed, t, x, inter, dist)
+
+
+def simulate_recordings(jobs: Sequence[SimJob], *, workers: int | None = None,
+                        progress: Callable[[int, int], None] | None = None) -> list[Recording]:
+    """Simulate and process every job (in ``workers`` processes); results in job order."""
+    n = len(jobs)
+    workers = workers if workers is not None else min(os.cpu_count() or 1, 8)
+    out: list[Recording] = []
+    if workers <= 1 or n <= 1:
+        for i, j in enumerate(jobs):
+            out.append(simulate_one(j))
+            if progress:
+                progress(i + 1, n)
+        return out
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        for i, rec in enumerate(pool.map(simulate_one, jobs, chunksize=4)):
+            out.append(rec)
+            if progress:
+                progress(i + 1, n)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Real flights (the paper's QDrone, ../shared/data/qdrone-real)
+
+_REAL_COLUMNS = ("t_s", "e_z_m", "xacc", "yacc", "zacc", "roll", "pitch", "yaw",
+                 "motor1", "motor2", "motor3", "motor4", "label")
+
+
+def real_flight(path: str | Path, base: Profile, decimation: int) -> Recording:
+    """A real flight of the base airframe, one row a TID sample, through the same features.
+
+    The CSV (format in ../shared/data/qdrone-real/README.md) carries e_z, the body specific
+    force, Euler angles and normalised motor commands: they become an aligned batch with
+    the altitude reference at e_z = 0, the motors as PWM on the profile's range, body rates from
+    the Euler angles. The hover references (yaw, yaw output, ‖a‖) are the means of the first
+    ``hover_settle_s`` (the flights start hovering, the take-off cut off). The flight is the
+    base's own, so its TID transform is the identity; it is applied all the same.
+    """
+    p = Path(path)
+    try:
+        d = np.genfromtxt(p, delimiter=",", names=True)
+    except (OSError, ValueError) as exc:
+        raise DatasetError(p, f"cannot read the flight CSV: {exc}") from None
+    names = d.dtype.names or ()
+    missing = [c for c in _REAL_COLUMNS if c not in names]
+    if missing:
+        raise DatasetError(p, f"missing column(s) {', '.join(missing)}; expected {', '.join(_REAL_COLUMNS)}")
+    t = np.asarray(d["t_s"], dtype=np.float64)
+    if len(t) < 10 or not np.all(np.diff(t) > 0):
+        raise DatasetError(p, "t_s must increase from row to row (one row a sample)")
+    rate = 1.0 / float(np.median(np.diff(t)))
+    if abs(rate - 1000.0) > 10.0:
+        raise DatasetError(p, f"rows at {rate:.1f} Hz; expected the 1 kHz TID rate")
+    mot = base.motors
+    span = mot.pwm_max - mot.pwm_min
+    roll, pitch, yaw = (np.asarray(d[k], np.float64) for k in ("roll", "pitch", "yaw"))
+    dt = np.gradient(t)
+    fields = {
+        "roll": roll, "pitch": pitch, "yaw": yaw,
+        "rollspeed": np.gradient(roll) / dt, "pitchspeed": np.gradient(pitch) / dt,
+        "yawspeed": np.gradient(np.unwrap(yaw)) / dt,
+        "xacc": np.asarray(d["xacc"], np.float64), "yacc": np.asarray(d["yacc"], np.float64),
+        "zacc": np.asarray(d["zacc"], np.float64),
+        "z": np.asarray(d["e_z_m"], np.float64), "vz": np.gradient(np.asarray(d["e_z_m"], np.float64)) / dt,
+        "vx": np.zeros_like(t), "vy": np.zeros_like(t),
+        "target_z": np.zeros_like(t), "target_vz": np.zeros_like(t),
+    }
+    for i in range(len(mot.spin)):
+        fields[f"servo{i + 1}"] = mot.pwm_min + span * np.asarray(d[f"motor{i + 1}"], np.float64)
+    time_us = np.round(t * 1e6)
+    batch = AlignedBatch(time_us, fields, True)
+    w = max(1, round(base.safety.hover_settle_s * 1000.0))
+    zero = compute(batch, References(z_ned=0.0, yaw=0.0, yaw_out=0.0, acc_norm=0.0), mot)
+    refs = References(z_ned=0.0, yaw=float(np.mean(np.unwrap(yaw[:w]))),
+                      yaw_out=float(np.mean(zero["yaw_out"][:w])),
+                      acc_norm=float(np.mean(zero["acc_norm"][:w])))
+    phys = compute(batch, refs, mot)
+    tt = TidTransform(base, base, 1000.0)
+    tid: dict[str, Array] = {}
+    for name, spec in FEATURES.items():
+        x = np.column_stack([phys[k] for k in tt.inputs(name)])
+        off = getattr(refs, name) if spec.hover_baseline else 0.0
+        x[:, 0] -= off
+        tt.restart(name, [float(x[0, 0])])
+        tid[name] = tt.run(name, x) + off
+    steps_t, steps_x = _steps_of(time_us, tid, decimation)
+    label = np.asarray(d["label"]) > 0.5
+    edges = np.flatnonzero(np.diff(np.concatenate([[False], label, [False]]).astype(np.int8)))
+    inter = tuple(Interaction("syt", float(time_us[a]), float(time_us[min(b, len(t) - 1)]),
+                              ((float(time_us[a]), float(time_us[min(b, len(t) - 1)])),))
+                  for a, b in zip(edges[::2], edges[1::2], strict=True))
+    return Recording(f"real/{p.stem}", base.name, "real", p.stem, 0, steps_t, steps_x, inter, ())
+
+
+def real_flights(folder: str | Path, base: Profile, decimation: int,
+                 exclude: Sequence[str] = ()) -> list[Recording]:
+    """Every ``*.csv`` flight of ``folder`` (sorted), leaving out the names in ``exclude``."""
+    f = Path(folder)
+    if not f.is_dir():
+        raise DatasetError(f, "no such folder of real flights")
+    files = sorted(f.glob("*.csv"))
+    unknown = sorted(set(exclude) - {p.stem for p in files})
+    if unknown:
+        raise DatasetError(f, f"cannot exclude {', '.join(unknown)}: no such flight "
+                              f"(have {', '.join(p.stem for p in files)})")
+    return [real_flight(p, base, decimation) for p in files if p.stem not in exclude]
+
+
+# --------------------------------------------------------------------------------------------
+# Targets and splits
+
+
+def onset_us(inter: Interaction, isp: str, delay_s: float) -> float:
+    """When the ISP is complete enough to call: the first pull (SDP), the second (CDDP), the
+    turn (SYT), plus ``delay_s``."""
+    k = 1 if isp == "cddp" and len(inter.pulls) > 1 else 0
+    return inter.pulls[k][0] + delay_s * 1e6 if inter.pulls else inter.start_us + delay_s * 1e6
+
+
+def targets(rec: Recording, isp: str, delay_s: float) -> NDArray[np.float32]:
+    """1 from the onset of each interaction of kind ``isp`` to its end, else 0."""
+    y = np.zeros(len(rec.time_us), np.float32)
+    for it in rec.interactions:
+        if it.kind == isp:
+            y[(rec.time_us >= onset_us(it, isp, delay_s)) & (rec.time_us <= it.end_us)] = 1.0
+    return y
+
+
+def split(recs: Sequence[Recording], fractions: tuple[float, float, float] = (0.5, 0.25, 0.25),
+          salt: str = "") -> tuple[list[Recording], list[Recording], list[Recording]]:
+    """Whole recordings into train / validation / test, by a hash of the name: deterministic,
+    stratified per (airframe, scenario) so every kind of scenario is on every side."""
+    groups: dict[tuple[str, str], list[Recording]] = {}
+    for r in recs:
+        groups.setdefault((r.airframe, r.scenario), []).append(r)
+    out: tuple[list[Recording], list[Recording], list[Recording]] = ([], [], [])
+    for key in sorted(groups):
+        g = sorted(groups[key], key=lambda r: hashlib.sha256((salt + r.name).encode()).hexdigest())
+        n = len(g)
+        n_train = max(1, math.floor(n * fractions[0] + 0.5)) if n else 0
+        n_val = math.floor(n * fractions[1] + 0.5) if n > 2 else (1 if n == 2 else 0)
+        out[0].extend(g[:n_train])
+        out[1].extend(g[n_train:n_train + n_val])
+        out[2].extend(g[n_train + n_val:])
+    return out
