@@ -114,7 +114,7 @@ def test_train_then_evaluate_end_to_end(tmp_path: Path, capsys: pytest.CaptureFi
     pytest.importorskip("torch")
     out = tmp_path / "sdp"
     code = main(["train", "--isp", "sdp", "--out", str(out), "--seeds", "2", "--duration", "9",
-                 "--lstm", "8", "--dense", "4", "--epochs", "1", "--quiet", "--jobs", "1",
+                 "--lstm", "8", "--dense", "4", "--epochs", "1", "--quiet", "--jobs", "1", "--no-cache",
                  "--airframe", str(ROOT / "airframes" / "qdrone-base.yaml")])
     assert code == 0
     m = load_model(out)
@@ -179,7 +179,7 @@ def test_leave_one_flight_out_trains_four_models_and_scores_each_on_its_flight(
         pytest.skip(f"the real QDrone flights are not at {REAL}")
     out = tmp_path / "lofo"
     code = main(["train", "--isp", "syt", "--out", str(out), "--seeds", "1", "--duration", "9",
-                 "--lstm", "4", "--dense", "2", "--epochs", "1", "--quiet", "--jobs", "1",
+                 "--lstm", "4", "--dense", "2", "--epochs", "1", "--quiet", "--jobs", "1", "--no-cache",
                  "--airframe", str(ROOT / "airframes" / "qdrone-base.yaml"), "--real", str(REAL),
                  "--leave-one-flight-out"])
     assert code == 0
@@ -201,3 +201,20 @@ def test_leave_one_flight_out_trains_four_models_and_scores_each_on_its_flight(
     # a model folder that is not there is a clear error, not a traceback
     assert main(["evaluate", "--suite", "real-syt", "--real", str(REAL), "--model",
                  str(tmp_path / "sdp-missing")]) == 1
+
+
+def test_the_recording_cache_gives_back_what_was_simulated(tmp_path: Path) -> None:
+    from companion.train.data import SimJob, simulate_recordings
+
+    jobs = [SimJob(BASE, BASE, "sdp", 3, 8.0, 10), SimJob(BASE, BASE, "push", 4, 8.0, 10)]
+    first = simulate_recordings(jobs, workers=1, cache=tmp_path)
+    assert len(list(tmp_path.glob("*.npz"))) == 2
+    again = simulate_recordings(jobs, workers=1, cache=tmp_path)
+    for a, b in zip(first, again, strict=True):
+        assert a.name == b.name and a.interactions == b.interactions
+        assert np.array_equal(a.x, b.x) and np.array_equal(a.time_us, b.time_us)
+    # a corrupt entry is simulated again, not trusted
+    victim = sorted(tmp_path.glob("*.npz"))[0]
+    victim.write_bytes(b"not a cache entry")
+    third = simulate_recordings(jobs, workers=1, cache=tmp_path)
+    assert [np.array_equal(a.x, b.x) for a, b in zip(first, third, strict=True)] == [True, True]

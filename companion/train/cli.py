@@ -57,6 +57,13 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     p.add_argument("--jobs", type=int, default=0, help="simulation processes (default: every core)")
     p.add_argument("--search", action="store_true", help="train the paper's search space and print it")
     p.add_argument("--search-minutes", type=float, default=3.0, help="budget per searched network")
+    p.add_argument("--search-layers", default="1,2,3", help="LSTM depths to search (Table 5: 1,2,3)")
+    p.add_argument("--search-units", default="100,200,300", help="first-layer widths (Table 5: 100,200,300)")
+    p.add_argument("--search-optimizers", default="rmsprop,adam")
+    p.add_argument("--search-features", default="2,3,4,6", help="feature counts (Table 5: 2,3,4,6)")
+    p.add_argument("--cache", default=str(REPO / ".cache" / "recordings"),
+                   help="folder of recordings already simulated (default %(default)s)")
+    p.add_argument("--no-cache", action="store_true", help="simulate everything again")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_train)
 
@@ -144,7 +151,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(f"simulating {len(jobs)} scenarios ({len(pos)} with {args.isp}, {len(neg)} without, "
                   f"{args.seeds} seeds, {len(frames)} airframes, {args.duration:g} s each)", file=sys.stderr)
-        recs = simulate_recordings(jobs, workers=args.jobs or None,
+        cache = None if args.no_cache else args.cache
+        recs = simulate_recordings(jobs, workers=args.jobs or None, cache=cache,
                                    progress=_progress("simulate", args.quiet))
         real: list[Any] = []
         real_dir = Path(args.real)
@@ -190,6 +198,11 @@ def _train_and_save(args: argparse.Namespace, cfg: Any, base: Any, frames: list[
 
     result = fit(cfg, train, val, quiet=args.quiet)
     persistence = max(1, round(cfg.persistence_s * cfg.rate_hz))
+    threshold, table = _tune_threshold(cfg, result, val)
+    if not args.quiet:
+        rows = ", ".join(f"{t:g}: {d}/{n} found, {f} false" for t, d, n, f in table)
+        print(f"threshold on validation: {rows} → {threshold:g}", file=sys.stderr)
+    cfg = replace(cfg, threshold=threshold)
     b_feature, b_threshold = fit_baseline(cfg.isp, train, persistence, cfg.grace_s)
     card = ModelCard(
         isp=cfg.isp, features=cfg.features, tid_rate_hz=1000.0, tid_base=base.name,
@@ -215,6 +228,8 @@ def _train_and_save(args: argparse.Namespace, cfg: Any, base: Any, frames: list[
             "train_seconds": round(result.seconds, 1), "history": result.history,
         },
         evaluation={"validation": result.validation.summary(),
+                    "threshold_on_validation": [{"threshold": t, "detected": d, "interactions": n, "false": f}
+                                                for t, d, n, f in table],
                     "baseline": {"feature": b_feature, "threshold": b_threshold,
                                  "rule": f"{b_feature} > threshold for the persistence time; threshold: the "
                                          "highest recall with no false detection on the training split"}},
@@ -229,6 +244,37 @@ def _train_and_save(args: argparse.Namespace, cfg: Any, base: Any, frames: list[
     print(json.dumps({"model": str(out), "seconds": seconds, "best_epoch": result.best_epoch,
                       "test_split": test_scores}, indent=1))
     return 0
+
+
+THRESHOLDS = (0.5, 0.6, 0.7, 0.8, 0.9)
+
+
+def _tune_threshold(cfg: Any, result: Any, val: list[Any]) -> tuple[float, list[tuple[float, int, int, int]]]:
+    """The decision threshold from the validation split: the best ``detected − FALSE_COST × false``
+    of :data:`THRESHOLDS` (the paper's 0.5 first; ties keep the lower)."""
+    from companion.decision import Decision
+    from companion.lstm import StreamingLstm
+    from companion.train.fit import FALSE_COST
+    from companion.train.scoring import Score, score_recording
+
+    lstm = StreamingLstm(result.weights)
+    probs = []
+    for rec in val:
+        lstm.reset()
+        probs.append(lstm.run((rec.features(cfg.features) - result.mean) / result.std))
+    persistence = max(1, round(cfg.persistence_s * cfg.rate_hz))
+    table = []
+    best, best_key = THRESHOLDS[0], -float("inf")
+    for thr in THRESHOLDS:
+        s = Score()
+        for rec, p in zip(val, probs, strict=True):
+            fired = Decision(thr, persistence).run(p)
+            s.add(score_recording(rec.name, rec.interactions, rec.time_us[fired], cfg.isp, cfg.grace_s))
+        table.append((thr, s.detected, s.interactions, s.false_detections))
+        key = s.detected - FALSE_COST * s.false_detections
+        if key > best_key:
+            best, best_key = thr, key
+    return best, table
 
 
 def _score_test(model: Any, test: list[Any], b_feature: str, b_threshold: float) -> dict[str, Any]:
@@ -265,9 +311,22 @@ def _search(args: argparse.Namespace, cfg: Any, train: list[Any], val: list[Any]
     from companion.train.recipes import FEATURE_LADDER
 
     rows = []
-    for layers, units, opt, nf in itertools.product((1, 2, 3), (100, 200, 300), ("rmsprop", "adam"),
-                                                    sorted(FEATURE_LADDER[cfg.isp])):
-        sizes = tuple(max(25, units // (2 ** i)) for i in range(layers))
+    try:
+        space = (tuple(int(v) for v in args.search_layers.split(",")),
+                 tuple(int(v) for v in args.search_units.split(",")),
+                 tuple(v.strip() for v in args.search_optimizers.split(",")),
+                 tuple(int(v) for v in args.search_features.split(",")))
+    except ValueError:
+        print("error: --search-layers/units/features take comma-separated whole numbers", file=sys.stderr)
+        return 2
+    bad = [n for n in space[3] if n not in FEATURE_LADDER[cfg.isp]] + [o for o in space[2]
+                                                                        if o not in ("adam", "rmsprop")]
+    if bad:
+        print(f"error: not in the search space: {bad} (features {sorted(FEATURE_LADDER[cfg.isp])}, "
+              "optimizers adam, rmsprop)", file=sys.stderr)
+        return 2
+    for layers, units, opt, nf in itertools.product(*space):
+        sizes = tuple(max(25, units // (2 ** i)) for i in range(layers))  # 200 → 200, 100 (the paper's)
         c = replace(cfg, architecture=Architecture(sizes, 50, cfg.architecture.dropout), optimizer=opt,
                     features=FEATURE_LADDER[cfg.isp][nf], max_minutes=args.search_minutes,
                     max_epochs=args.epochs)

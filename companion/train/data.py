@@ -14,6 +14,7 @@ validation or test, never cut between them.
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import os
 from collections.abc import Callable, Sequence
@@ -136,23 +137,106 @@ def simulate_one(job: SimJob) -> Recording:
 
 
 def simulate_recordings(jobs: Sequence[SimJob], *, workers: int | None = None,
-                        progress: Callable[[int, int], None] | None = None) -> list[Recording]:
-    """Simulate and process every job (in ``workers`` processes); results in job order."""
+                        progress: Callable[[int, int], None] | None = None,
+                        cache: str | Path | None = None) -> list[Recording]:
+    """Simulate and process every job (in ``workers`` processes); results in job order.
+
+    ``cache``: a folder of recordings already made, keyed by everything that defines one (the
+    profiles' bytes, the job, and the source of the simulator and the feature path), so a
+    change to any of them simulates again.
+    """
     n = len(jobs)
     workers = workers if workers is not None else min(os.cpu_count() or 1, 8)
-    out: list[Recording] = []
-    if workers <= 1 or n <= 1:
-        for i, j in enumerate(jobs):
-            out.append(simulate_one(j))
-            if progress:
-                progress(i + 1, n)
-        return out
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        for i, rec in enumerate(pool.map(simulate_one, jobs, chunksize=4)):
-            out.append(rec)
-            if progress:
-                progress(i + 1, n)
-    return out
+    out: list[Recording | None] = [None] * n
+    keys = [_cache_key(j) for j in jobs] if cache is not None else []
+    todo = list(range(n))
+    if cache is not None:
+        todo = []
+        for i, k in enumerate(keys):
+            rec = _cache_read(Path(cache) / f"{k}.npz")
+            if rec is None:
+                todo.append(i)
+            else:
+                out[i] = rec
+    done = n - len(todo)
+
+    def finish(i: int, rec: Recording) -> None:
+        nonlocal done
+        out[i] = rec
+        if cache is not None:
+            _cache_write(Path(cache) / f"{keys[i]}.npz", rec)
+        done += 1
+        if progress:
+            progress(done, n)
+
+    if workers <= 1 or len(todo) <= 1:
+        for i in todo:
+            finish(i, simulate_one(jobs[i]))
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            made = pool.map(simulate_one, [jobs[i] for i in todo], chunksize=4)
+            for i, rec in zip(todo, made, strict=True):
+                finish(i, rec)
+    if progress and not todo:
+        progress(n, n)
+    return [r for r in out if r is not None]
+
+
+_SOURCE_HASH: list[str] = []
+
+
+def _source_hash() -> str:
+    """sha256 of the package source that makes a recording (everything but companion/train)."""
+    if not _SOURCE_HASH:
+        root = Path(__file__).resolve().parents[1]
+        h = hashlib.sha256()
+        for p in sorted(root.rglob("*.py")):
+            if "train" not in p.relative_to(root).parts:
+                h.update(p.relative_to(root).as_posix().encode())
+                h.update(p.read_bytes())
+        h.update(Path(__file__).read_bytes())
+        _SOURCE_HASH.append(h.hexdigest())
+    return _SOURCE_HASH[0]
+
+
+def _cache_key(j: SimJob) -> str:
+    h = hashlib.sha256(_source_hash().encode())
+    for prof in (j.airframe, j.base):
+        try:
+            h.update(Path(prof.path).read_bytes())
+        except OSError:
+            h.update(repr(prof).encode())
+    h.update(json.dumps([j.scenario, j.seed, j.duration_s, j.decimation, j.transform, j.people]).encode())
+    return h.hexdigest()[:32]
+
+
+def _cache_write(path: Path, rec: Recording) -> None:
+    meta = {"name": rec.name, "airframe": rec.airframe, "source": rec.source, "scenario": rec.scenario,
+            "seed": rec.seed, "disturbances": list(rec.disturbances),
+            "interactions": [[i.kind, i.start_us, i.end_us, [list(p) for p in i.pulls]]
+                             for i in rec.interactions]}
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, time_us=rec.time_us, x=rec.x, meta=np.asarray(json.dumps(meta)))
+        os.replace(tmp, path)
+    except OSError:
+        pass  # a cache that cannot be written only costs time
+
+
+def _cache_read(path: Path) -> Recording | None:
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            t, x = z["time_us"], z["x"]
+        inter = tuple(Interaction(k, float(a), float(b), tuple((float(p), float(q)) for p, q in pulls))
+                      for k, a, b, pulls in meta["interactions"])
+        return Recording(meta["name"], meta["airframe"], meta["source"], meta["scenario"], int(meta["seed"]),
+                         t, x, inter, tuple(meta["disturbances"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None  # unreadable: simulate again
 
 
 # --------------------------------------------------------------------------------------------

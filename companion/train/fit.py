@@ -12,7 +12,7 @@ a gain of 1 ± ``scale`` per crop (people differ by ±10 % in force, paper §3).
 
 After each epoch the validation recordings run whole, from zero state, through the decision
 rule, and are scored as the evaluation scores (:mod:`companion.train.scoring`); the epoch with
-the best ``detected − 3 × false detections`` (then the lowest validation loss) is kept, and
+the best ``detected − FALSE_COST × false detections`` (then the lowest validation loss) is kept, and
 training stops after ``patience`` epochs without a better one.
 """
 
@@ -35,7 +35,11 @@ from companion.model import Architecture
 from companion.train.data import Recording, targets
 from companion.train.scoring import DEFAULT_GRACE_S, Score, score_recording
 
-__all__ = ["TrainConfig", "TrainResult", "fit", "fit_baseline", "threshold_fired"]
+__all__ = ["FALSE_COST", "TrainConfig", "TrainResult", "fit", "fit_baseline", "threshold_fired"]
+
+#: a false release drops a payload on someone; a missed pull is pulled again: model selection
+#: and threshold tuning count one false detection as this many missed interactions
+FALSE_COST = 10.0
 
 Array = NDArray[np.float64]
 
@@ -159,7 +163,7 @@ def fit(cfg: TrainConfig, train: Sequence[Recording], val: Sequence[Recording], 
         sched.step()
         net.eval()
         v_loss, v_score = _validate(net, vx, vy, val, cfg, persistence)
-        key = (v_score.detected - 3.0 * v_score.false_detections, -v_loss)
+        key = (v_score.detected - FALSE_COST * v_score.false_detections, -v_loss)
         improved = best is None or key > best
         if improved:
             best, best_epoch, best_score = key, epoch, v_score
