@@ -184,8 +184,39 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         phys, tid = fb.physical[name], fb.tid[name]
         print(f"  {name:<8} {np.nanmax(phys[inside]):17.3f} {unit:<4} {np.nanmax(tid[inside]):7.3f} "
               f"{unit:<4} {np.nanmax(fbb.physical[name][inside_b]):21.3f} {unit}")
-    print("  detection, hold and release: not yet (the detectors and the service are the next "
-          "issues); `companion tid apply` and `companion sim` work today.")
+    model_dir = Path(_default_base()).parent.parent / "models" / "sdp"
+    if not (model_dir / "model.json").exists():
+        print(f"  no detector at {model_dir}: train one with `companion train --isp sdp --out {model_dir}`")
+        return 0
+    from companion.detector import Detector
+    from companion.model import load_model
+
+    model = load_model(model_dir)
+    model.check_tid(base)
+    c = model.card
+    print(f"  detector: {model_dir.name} (LSTM {'→'.join(map(str, c.architecture.lstm))}, "
+          f"{c.rate_hz:g} Hz steps, P > {c.threshold:g} for {c.persistence_s * 1e3:g} ms)")
+    for scenario, what in (("sdp", "the pull"), ("push+knock", "pushes and a knock"),
+                           ("wind", "a windy hover")):
+        run = r if scenario == "sdp" else simulate(air, scenario, args.seed, duration_s=12.0)
+        det = Detector(model)
+        live = FeaturePipeline(air, base)
+        fired = []
+        for i, (_, m) in enumerate(run.messages):  # message by message, as from the link
+            live.push(Received(1, 1, m))
+            if i % 16 == 15:
+                for b in live.pull():
+                    fired.extend(det.push(b))
+        for b in live.pull():
+            fired.extend(det.push(b))
+        times = [(d.time_us - run.boot_offset_us) / 1e6 for d in fired]
+        if scenario == "sdp" and times:
+            print(f"  {what}: DETECTED at t = {times[0]:.2f} s, {times[0] - it.t_start:.2f} s after the grab")
+        elif scenario == "sdp":
+            print(f"  {what}: missed")
+        else:
+            print(f"  {what}: {'no detection (right)' if not times else 'FALSE detection at ' + str(times)}")
+    print("  hold and release: not yet (the service is the next issue).")
     return 0
 
 

@@ -50,10 +50,13 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     p.add_argument("--dense", type=int, default=50)
     p.add_argument("--dropout", type=float, default=0.2)
     p.add_argument("--optimizer", default="adam", choices=("adam", "rmsprop"))
+    p.add_argument("--lr", type=float, default=1e-3, help="learning rate (default 1e-3, ×0.95 per epoch)")
     p.add_argument("--epochs", type=int, default=40)
-    p.add_argument("--patience", type=int, default=6)
+    p.add_argument("--patience", type=int, default=10)
+    p.add_argument("--min-epochs", type=int, default=12)
     p.add_argument("--max-minutes", type=float, default=20.0, help="training budget (default 20)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (default: every core)")
     p.add_argument("--jobs", type=int, default=0, help="simulation processes (default: every core)")
     p.add_argument("--search", action="store_true", help="train the paper's search space and print it")
     p.add_argument("--search-minutes", type=float, default=3.0, help="budget per searched network")
@@ -142,6 +145,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         arch = Architecture(sizes, args.dense, args.dropout)
         cfg = TrainConfig(isp=args.isp, features=recipes.FEATURES[args.isp], architecture=arch,
                           optimizer=args.optimizer, max_epochs=args.epochs, patience=args.patience,
+                          min_epochs=min(args.min_epochs, args.epochs), lr=args.lr, lr_decay=0.95,
+                          threads=max(0, args.threads),
                           max_minutes=args.max_minutes, seed=args.seed)
         decimation = round(1000.0 / cfg.rate_hz)
         pos, neg = recipes.scenarios(args.isp)
@@ -246,15 +251,12 @@ def _train_and_save(args: argparse.Namespace, cfg: Any, base: Any, frames: list[
     return 0
 
 
-THRESHOLDS = (0.5, 0.6, 0.7, 0.8, 0.9)
-
-
 def _tune_threshold(cfg: Any, result: Any, val: list[Any]) -> tuple[float, list[tuple[float, int, int, int]]]:
     """The decision threshold from the validation split: the best ``detected − FALSE_COST × false``
     of :data:`THRESHOLDS` (the paper's 0.5 first; ties keep the lower)."""
     from companion.decision import Decision
     from companion.lstm import StreamingLstm
-    from companion.train.fit import FALSE_COST
+    from companion.train.fit import FALSE_COST, THRESHOLDS
     from companion.train.scoring import Score, score_recording
 
     lstm = StreamingLstm(result.weights)
@@ -264,7 +266,8 @@ def _tune_threshold(cfg: Any, result: Any, val: list[Any]) -> tuple[float, list[
         probs.append(lstm.run((rec.features(cfg.features) - result.mean) / result.std))
     persistence = max(1, round(cfg.persistence_s * cfg.rate_hz))
     table = []
-    best, best_key = THRESHOLDS[0], -float("inf")
+    best: float = THRESHOLDS[0]
+    best_key = -float("inf")
     for thr in THRESHOLDS:
         s = Score()
         for rec, p in zip(val, probs, strict=True):

@@ -11,7 +11,8 @@ Augmentation (paper §4: a bias of 0.05 and Gaussian noise σ 0.0025, in normali
 a gain of 1 ± ``scale`` per crop (people differ by ±10 % in force, paper §3).
 
 After each epoch the validation recordings run whole, from zero state, through the decision
-rule, and are scored as the evaluation scores (:mod:`companion.train.scoring`); the epoch with
+rule at each of :data:`THRESHOLDS`, and are scored as the evaluation scores
+(:mod:`companion.train.scoring`) at the best of them; the epoch with
 the best ``detected − FALSE_COST × false detections`` (then the lowest validation loss) is kept, and
 training stops after ``patience`` epochs without a better one.
 """
@@ -55,7 +56,8 @@ class TrainConfig:
     batch: int = 32
     window_s: float = 8.0
     max_epochs: int = 40
-    patience: int = 6
+    patience: int = 8
+    min_epochs: int = 12
     max_minutes: float = 20.0
     seed: int = 0
     onset_s: float = 0.3  # a knock lasts at most 0.2 s, a pull at least 0.5 s
@@ -162,7 +164,7 @@ def fit(cfg: TrainConfig, train: Sequence[Recording], val: Sequence[Recording], 
                 _progress(f"epoch {epoch}/{cfg.max_epochs} [{bar}] loss {np.mean(losses):.4f}")
         sched.step()
         net.eval()
-        v_loss, v_score = _validate(net, vx, vy, val, cfg, persistence)
+        v_loss, v_thr, v_score = _validate(net, vx, vy, val, cfg, persistence)
         key = (v_score.detected - FALSE_COST * v_score.false_detections, -v_loss)
         improved = best is None or key > best
         if improved:
@@ -170,15 +172,17 @@ def fit(cfg: TrainConfig, train: Sequence[Recording], val: Sequence[Recording], 
             best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
         row = {"epoch": epoch, "train_loss": float(np.mean(losses)), "val_loss": v_loss,
                "val_detected": v_score.detected, "val_interactions": v_score.interactions,
-               "val_false": v_score.false_detections, "seconds": time.monotonic() - t_start}
+               "val_false": v_score.false_detections, "val_threshold": v_thr,
+               "seconds": time.monotonic() - t_start}
         history.append(row)
         if not quiet:
             _progress(f"epoch {epoch}/{cfg.max_epochs} loss {row['train_loss']:.4f} val loss {v_loss:.4f} "
-                      f"val found {v_score.detected}/{v_score.interactions} false {v_score.false_detections}"
+                      f"val found {v_score.detected}/{v_score.interactions} false {v_score.false_detections} "
+                      f"at P > {v_thr:g}"
                       f"{' *' if improved else ''} ({row['seconds']:.0f} s)")
             if sys.stderr.isatty():
                 sys.stderr.write("\n")
-        if epoch - best_epoch >= cfg.patience:
+        if epoch - best_epoch >= cfg.patience and epoch >= cfg.min_epochs:
             break
         if (time.monotonic() - t_start) / 60.0 > cfg.max_minutes:
             if not quiet:
@@ -237,11 +241,16 @@ def _batch(crops: list[tuple[NDArray[np.float32], NDArray[np.float32]]], n_in: i
     return xb, yb, mb
 
 
+#: the decision thresholds tried on validation (the paper's 0.5 first; ties keep the lower)
+THRESHOLDS = (0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
+
+
 def _validate(net: Any, vx: list[NDArray[np.float32]], vy: list[NDArray[np.float32]],
-              val: Sequence[Recording], cfg: TrainConfig, persistence: int) -> tuple[float, Score]:
+              val: Sequence[Recording], cfg: TrainConfig, persistence: int) -> tuple[float, float, Score]:
+    """Validation loss, and the event-level score at the best of :data:`THRESHOLDS`."""
     import torch
 
-    total = Score()
+    totals = {thr: Score() for thr in THRESHOLDS}
     losses, weights = [], []
     with torch.no_grad():
         for i in range(0, len(vx), 32):
@@ -258,9 +267,11 @@ def _validate(net: Any, vx: list[NDArray[np.float32]], vy: list[NDArray[np.float
                 losses.append(float(bce.sum()))
                 weights.append(len(y))
                 p = 1.0 / (1.0 + np.exp(-lg))
-                fired = Decision(cfg.threshold, persistence).run(p)
-                total.add(score_recording(r.name, r.interactions, r.time_us[fired], cfg.isp, cfg.grace_s))
-    return (sum(losses) / max(1, sum(weights))), total
+                for thr, total in totals.items():
+                    fired = Decision(thr, persistence).run(p)
+                    total.add(score_recording(r.name, r.interactions, r.time_us[fired], cfg.isp, cfg.grace_s))
+    best = max(THRESHOLDS, key=lambda t: (totals[t].detected - FALSE_COST * totals[t].false_detections, -t))
+    return (sum(losses) / max(1, sum(weights))), best, totals[best]
 
 
 # --------------------------------------------------------------------------------------------
