@@ -185,16 +185,19 @@ def simulate_recordings(jobs: Sequence[SimJob], *, workers: int | None = None,
 _SOURCE_HASH: list[str] = []
 
 
+#: the modules a recording is made by (the simulator, the feature path, the detector's steps)
+_MAKERS = ("sim/*.py", "pipeline.py", "features.py", "tid.py", "resample.py", "frames.py", "profile.py",
+           "messages.py", "loopmodel.py", "detector.py", "train/data.py")
+
+
 def _source_hash() -> str:
-    """sha256 of the package source that makes a recording (everything but companion/train)."""
+    """sha256 of the package source that makes a recording (:data:`_MAKERS`)."""
     if not _SOURCE_HASH:
         root = Path(__file__).resolve().parents[1]
         h = hashlib.sha256()
-        for p in sorted(root.rglob("*.py")):
-            if "train" not in p.relative_to(root).parts:
-                h.update(p.relative_to(root).as_posix().encode())
-                h.update(p.read_bytes())
-        h.update(Path(__file__).read_bytes())
+        for p in sorted({p for pattern in _MAKERS for p in root.glob(pattern)}):
+            h.update(p.relative_to(root).as_posix().encode())
+            h.update(p.read_bytes())
         _SOURCE_HASH.append(h.hexdigest())
     return _SOURCE_HASH[0]
 
