@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.detector import Detector
+from companion.detector import Detector, Segment
 from companion.messages import Received
 from companion.model import load_model
 from companion.pipeline import FeatureBatch, FeaturePipeline, concat
@@ -97,6 +97,45 @@ def figure(path: Path, model_dir: Path, airframe: str, scenario: str, seed: int,
     return path
 
 
+def real_figure(path: Path, model_dir: Path, flight: Path) -> Path:
+    """A real QDrone flight through a model that never saw it (a leave-one-flight-out model)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from companion.train.data import real_flight
+
+    base = load_profile(REPO / "airframes" / "qdrone-base.yaml")
+    model = load_model(model_dir)
+    rec = real_flight(flight, base, model.card.decimation)
+    det = Detector(model)
+    p = det.probabilities(Segment(rec.time_us, rec.features(model.card.features).astype(np.float64), True))
+    fired = det.decision.run(p)
+    t = (rec.time_us - rec.time_us[0]) / 1e6
+    fig, ax = plt.subplots(3, 1, figsize=(9, 6), sharex=True)
+    ax[0].plot(t, rec.features(("yaw",))[:, 0], lw=0.8)
+    ax[0].set_ylabel("ψ − ψ_ref (rad)")
+    ax[1].plot(t, rec.features(("yaw_out",))[:, 0], lw=0.8)
+    ax[1].set_ylabel("yaw-loop output")
+    ax[2].plot(t, p, lw=1.0, label="P")
+    ax[2].plot(t[fired], p[fired], "v", color="C1", label="detection")
+    ax[2].axhline(model.card.threshold, color="grey", lw=0.5, ls="--")
+    ax[2].set_ylabel("P")
+    ax[2].set_ylim(-0.05, 1.1)
+    ax[2].legend(loc="upper left", fontsize=8)
+    t0 = rec.time_us[0]
+    for it in rec.interactions:
+        for a in ax:
+            a.axvspan((it.start_us - t0) / 1e6, (it.end_us - t0) / 1e6, color="orange", alpha=0.2, lw=0)
+    ax[2].set_xlabel("time (s); orange: the authors' twist labels")
+    ax[0].set_title(f"real flight {flight.stem}, SYT model trained without it ({model_dir.name})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=str(REPO / "docs" / "img"))
@@ -111,6 +150,11 @@ def main(argv: list[str] | None = None) -> int:
             continue
         seed = EVAL_SEED_START + 90_000 + k
         print(figure(out / f"{stem}.png", mdir, airframe, scenario, seed, wind, title))
+    real = REPO.parent / "shared" / "data" / "qdrone-real"
+    for flight in sorted(real.glob("*.csv")):
+        mdir = Path(args.models) / "syt-lofo" / flight.stem
+        if (mdir / "model.json").exists():
+            print(real_figure(out / f"result-real-{flight.stem}.png", mdir, flight))
     return 0
 
 
