@@ -202,13 +202,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         det = Detector(model)
         live = FeaturePipeline(air, base)
         fired = []
-        for i, (_, m) in enumerate(run.messages):  # message by message, as from the link
-            live.push(Received(1, 1, m))
-            if i % 16 == 15:
-                for b in live.pull():
-                    fired.extend(det.push(b))
-        for b in live.pull():
-            fired.extend(det.push(b))
+        for chunk in live.stream((Received(1, 1, m) for _, m in run.messages), every=16):
+            for b in chunk:  # a few messages at a time, as from the link
+                fired.extend(det.push(b))
         times = [(d.time_us - run.boot_offset_us) / 1e6 for d in fired]
         if scenario == "sdp" and times:
             print(f"  {what}: DETECTED at t = {times[0]:.2f} s, {times[0] - it.t_start:.2f} s after the grab")

@@ -9,7 +9,7 @@ the replay of a ``.tlog``.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -107,13 +107,16 @@ class FeaturePipeline:
 
     def run(self, records: Iterable[Received], every: int = 256) -> list[FeatureBatch]:
         """Offline: push everything, pulling as it goes."""
-        out: list[FeatureBatch] = []
+        return [b for batch in self.stream(records, every) for b in batch]
+
+    def stream(self, records: Iterable[Received], every: int = 64) -> Iterator[list[FeatureBatch]]:
+        """Push the records, yielding what each ``every`` of them completes (about 20 ms of
+        telemetry at a time for the default, as a link delivers it), and what is left at the end."""
         for i, rx in enumerate(records):
             self.push(rx)
             if i % every == every - 1:
-                out.extend(self.pull())
-        out.extend(self.pull())
-        return out
+                yield self.pull()
+        yield self.pull()
 
     def _process(self, batch: AlignedBatch, refs: features.References) -> FeatureBatch:
         phys = features.compute(batch, refs, self.airframe.motors)

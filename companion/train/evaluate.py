@@ -143,11 +143,8 @@ def run_job(job: EvalJob) -> tuple[str, tuple[Interaction, ...], list[float], li
     is_yaw = b is not None and b[0] == "|yaw|"
     runs: list[tuple[list[np.ndarray[Any, Any]], list[np.ndarray[Any, Any]]]] = []
     fired: list[float] = []
-    msgs = r.messages
-    for i in range(0, len(msgs), 64):  # about 20 ms of telemetry at a time, as a link delivers it
-        for _, m in msgs[i:i + 64]:
-            pipe.push(Received(1, 1, m))
-        for batch in pipe.pull():
+    for batches in pipe.stream(Received(1, 1, m) for _, m in r.messages):
+        for batch in batches:
             fired.extend(d.time_us for d in det.push(batch))
             for seg in bsteps.push(batch):
                 if seg.start or not runs:  # the baseline's rule restarts with the detector's

@@ -54,11 +54,8 @@ def figure(path: Path, model_dir: Path, airframe: str, scenario: str, seed: int,
     det.trace = []
     batches: list[FeatureBatch] = []
     fired: list[float] = []
-    msgs = r.messages
-    for i in range(0, len(msgs), 64):
-        for _, m in msgs[i:i + 64]:
-            pipe.push(Received(1, 1, m))
-        for b in pipe.pull():
+    for chunk in pipe.stream(Received(1, 1, m) for _, m in r.messages):
+        for b in chunk:
             batches.append(b)
             fired.extend(d.time_us for d in det.push(b))
     fb = concat(batches)
