@@ -38,9 +38,9 @@ from companion.errors import ModelError
 from companion.messages import Received
 from companion.model import Model, load_model
 from companion.pipeline import FeaturePipeline
-from companion.profile import Profile, load_profile
+from companion.profile import Profile
 from companion.train.data import Interaction, Recording, real_flights
-from companion.train.fit import threshold_fired
+from companion.train.fit import baseline_signal, threshold_fired
 from companion.train.recipes import EVAL_SEED_START
 from companion.train.scoring import Score, score_recording
 
@@ -230,8 +230,7 @@ def evaluate_real(model_paths: Sequence[str], folder: str | Path, base: Profile)
             res.scenarios += 1
             res.model.add(score_recording(rec.name, rec.interactions, fired, model.card.isp, grace))
             if b is not None:
-                sig = (np.abs(rec.features(("yaw",))[:, 0]) if b[0] == "|yaw|"
-                       else rec.features(("e_z",))[:, 0])
+                _, sig = baseline_signal(rec, model.card.isp)
                 bf = rec.time_us[threshold_fired(sig, b[1], model.card.persistence_steps)]
                 res.baseline.add(score_recording(rec.name, rec.interactions, bf, model.card.isp, grace))
         out.append(res)
@@ -243,6 +242,3 @@ def _detect_recording(model: Model, rec: Recording) -> list[float]:
     p = det.probabilities(Segment(rec.time_us, rec.features(model.card.features).astype(np.float64), True))
     return [float(rec.time_us[i]) for i in det.decision.run(p)]
 
-
-def load_profiles(base: str, test: str) -> tuple[Profile, Profile]:
-    return load_profile(base), load_profile(test)
