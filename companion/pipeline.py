@@ -120,27 +120,39 @@ class FeaturePipeline:
 
     def _process(self, batch: AlignedBatch, refs: features.References) -> FeatureBatch:
         phys = features.compute(batch, refs, self.airframe.motors)
-        tid: dict[str, Array] = {}
-        for name, spec in FEATURES.items():
-            x = np.column_stack([phys[k] for k in self.transform.inputs(name)])
-            # the deviation from the hover mean (NaN, so no TID value, until hover is latched)
-            base = getattr(refs, name) if spec.hover_baseline else 0.0
-            if spec.hover_baseline:
-                x = x.copy()
-                x[:, 0] -= base
-            y = np.full(len(batch), np.nan)
-            finite = np.all(np.isfinite(x), axis=1)
-            # contiguous finite runs; a run that starts after NaNs restarts the filter
-            edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
-            for a, b in zip(edges[::2], edges[1::2], strict=True):
-                if a > 0 or not self._armed[name]:
-                    self.transform.restart(name, [float(x[a, 0])])
-                y[a:b] = self.transform.run(name, x[a:b]) + base
-                self._armed[name] = True
-            if len(batch) and not finite[-1]:
-                self._armed[name] = False
-            tid[name] = y
+        tid = to_tid(self.transform, phys, refs, self._armed)
         return FeatureBatch(batch.time_us, phys, tid, batch.segment_start)
+
+
+def to_tid(transform: TidTransform, phys: Mapping[str, Array], refs: features.References,
+           armed: dict[str, bool]) -> dict[str, Array]:
+    """Every feature through its TID filter, carrying the filters' state from call to call.
+
+    ``armed[name]`` is true while the feature's filter runs on from the previous call; a run of
+    finite samples that starts after NaNs (or with the filter not armed) restarts it at that
+    run's first value. Hover-baseline features are transformed about their latched mean.
+    """
+    tid: dict[str, Array] = {}
+    for name, spec in FEATURES.items():
+        x = np.column_stack([phys[k] for k in transform.inputs(name)])
+        # the deviation from the hover mean (NaN, so no TID value, until hover is latched)
+        base = getattr(refs, name) if spec.hover_baseline else 0.0
+        if spec.hover_baseline:
+            x = x.copy()
+            x[:, 0] -= base
+        y = np.full(x.shape[0], np.nan)
+        finite = np.all(np.isfinite(x), axis=1)
+        # contiguous finite runs; a run that starts after NaNs restarts the filter
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
+        for a, b in zip(edges[::2], edges[1::2], strict=True):
+            if a > 0 or not armed.get(name, False):
+                transform.restart(name, [float(x[a, 0])])
+            y[a:b] = transform.run(name, x[a:b]) + base
+            armed[name] = True
+        if x.shape[0] and not finite[-1]:
+            armed[name] = False
+        tid[name] = y
+    return tid
 
 
 def _slice(batch: AlignedBatch, a: int, b: int) -> AlignedBatch:

@@ -29,7 +29,7 @@ from companion.detector import Steps
 from companion.errors import DatasetError
 from companion.features import References, compute
 from companion.messages import Received
-from companion.pipeline import FeaturePipeline, concat
+from companion.pipeline import FeaturePipeline, concat, to_tid
 from companion.profile import Profile
 from companion.resample import AlignedBatch
 from companion.tid import FEATURES, TidTransform
@@ -298,14 +298,7 @@ def real_flight(path: str | Path, base: Profile, decimation: int) -> Recording:
                       yaw_out=float(np.mean(zero["yaw_out"][:w])),
                       acc_norm=float(np.mean(zero["acc_norm"][:w])))
     phys = compute(batch, refs, mot)
-    tt = TidTransform(base, base, 1000.0)
-    tid: dict[str, Array] = {}
-    for name, spec in FEATURES.items():
-        x = np.column_stack([phys[k] for k in tt.inputs(name)])
-        off = getattr(refs, name) if spec.hover_baseline else 0.0
-        x[:, 0] -= off
-        tt.restart(name, [float(x[0, 0])])
-        tid[name] = tt.run(name, x) + off
+    tid = to_tid(TidTransform(base, base, 1000.0), phys, refs, {})
     steps_t, steps_x = _steps_of(time_us, tid, decimation)
     label = np.asarray(d["label"]) > 0.5
     edges = np.flatnonzero(np.diff(np.concatenate([[False], label, [False]]).astype(np.int8)))
