@@ -11,7 +11,9 @@
     ├── DatasetError(path, reason) a training dataset folder or file is missing, malformed or
     │                              of another format version
     ├── ScenarioError(reason)      a simulator scenario name or option is not understood
+    ├── ConfigError(reason)        a service option or the environment it runs in is unusable
     └── LinkError                  something went wrong on the MAVLink link
+        ├── TransportClosed        the socket or serial device can carry no more bytes
         ├── LinkLost               the autopilot stopped talking
         ├── CommandTimeout(command)
         │                          a COMMAND_LONG got no COMMAND_ACK after all retries
@@ -71,6 +73,14 @@ class ScenarioError(CompanionError):
 
 class LinkError(CompanionError):
     """Base class of errors on the MAVLink link."""
+
+
+class ConfigError(CompanionError):
+    """Raised when a service option, a key file or the event-log folder is unusable."""
+
+
+class TransportClosed(LinkError):
+    """Raised when a transport can no longer carry bytes (peer closed, device gone)."""
 
 
 class LinkLost(LinkError):

@@ -27,12 +27,19 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.messages import (
     MSG_ID_ATTITUDE,
+    MSG_ID_COMMAND_ACK,
+    MSG_ID_COMMAND_LONG,
     MSG_ID_HEARTBEAT,
     MSG_ID_HIGHRES_IMU,
     MSG_ID_LOCAL_POSITION_NED,
     MSG_ID_POSITION_TARGET_LOCAL_NED,
     MSG_ID_SERVO_OUTPUT_RAW,
+    MSG_ID_SET_POSITION_TARGET_LOCAL_NED,
+    MSG_ID_STATUSTEXT,
+    STATUSTEXT_MAX,
     Attitude,
+    CommandAck,
+    CommandLong,
     Heartbeat,
     HighresImu,
     LocalPositionNed,
@@ -40,6 +47,8 @@ from companion.messages import (
     PositionTargetLocalNed,
     Received,
     ServoOutputRaw,
+    SetPositionTargetLocalNed,
+    StatusText,
 )
 
 __all__ = [
@@ -170,6 +179,22 @@ def _to_pymavlink(message: Message) -> Any:
                 temperature=0.0,
                 fields_updated=_IMU_ACC_GYRO_UPDATED,
             )
+        case CommandLong():
+            return mavlink2.MAVLink_command_long_message(
+                message.target_system, message.target_component, message.command,
+                message.confirmation, *message.params)
+        case CommandAck():
+            return mavlink2.MAVLink_command_ack_message(
+                message.command, message.result, message.progress, message.result_param2,
+                message.target_system, message.target_component)
+        case StatusText():
+            text = message.text.encode("utf-8", "replace")[:STATUSTEXT_MAX]
+            return mavlink2.MAVLink_statustext_message(message.severity, text, 0, 0)
+        case SetPositionTargetLocalNed():
+            return mavlink2.MAVLink_set_position_target_local_ned_message(
+                message.time_boot_ms, message.target_system, message.target_component,
+                message.coordinate_frame, message.type_mask, message.x, message.y, message.z,
+                message.vx, message.vy, message.vz, 0.0, 0.0, 0.0, message.yaw, 0.0)
         case _:
             assert_never(message)
 
@@ -204,6 +229,22 @@ def _from_pymavlink(msg: Any) -> Message | None:
         )
     if msg_id == MSG_ID_HEARTBEAT:
         return Heartbeat(msg.type, msg.autopilot, msg.base_mode, msg.custom_mode, msg.system_status)
+    if msg_id == MSG_ID_COMMAND_LONG:
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+        return CommandLong(msg.target_system, msg.target_component, msg.command, msg.confirmation,
+                           params)
+    if msg_id == MSG_ID_COMMAND_ACK:
+        return CommandAck(msg.command, msg.result, getattr(msg, "progress", 0) or 0,
+                          getattr(msg, "result_param2", 0) or 0, getattr(msg, "target_system", 0) or 0,
+                          getattr(msg, "target_component", 0) or 0)
+    if msg_id == MSG_ID_STATUSTEXT:
+        raw = msg.text
+        text = raw.decode("utf-8", "replace") if isinstance(raw, bytes | bytearray) else str(raw)
+        return StatusText(msg.severity, text.split("\x00", 1)[0])
+    if msg_id == MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
+        return SetPositionTargetLocalNed(msg.time_boot_ms, msg.target_system, msg.target_component,
+                                         msg.coordinate_frame, msg.type_mask, msg.x, msg.y, msg.z,
+                                         msg.vx, msg.vy, msg.vz, msg.yaw)
     return None
 
 

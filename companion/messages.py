@@ -17,6 +17,51 @@ MSG_ID_LOCAL_POSITION_NED = 32
 MSG_ID_SERVO_OUTPUT_RAW = 36
 MSG_ID_POSITION_TARGET_LOCAL_NED = 85
 MSG_ID_HIGHRES_IMU = 105
+MSG_ID_SET_POSITION_TARGET_LOCAL_NED = 84
+MSG_ID_COMMAND_LONG = 76
+MSG_ID_COMMAND_ACK = 77
+MSG_ID_STATUSTEXT = 253
+
+# MAV_RESULT (COMMAND_ACK.result)
+MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_TEMPORARILY_REJECTED = 1
+MAV_RESULT_DENIED = 2
+MAV_RESULT_UNSUPPORTED = 3
+MAV_RESULT_FAILED = 4
+MAV_RESULT_IN_PROGRESS = 5
+MAV_RESULT_CANCELLED = 6
+
+# MAV_CMD ids the product sends or answers
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_DO_SET_SERVO = 183
+MAV_CMD_DO_REPOSITION = 192
+MAV_CMD_DO_GRIPPER = 211
+MAV_CMD_REQUEST_MESSAGE = 512
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+
+# HEARTBEAT fields
+MAV_TYPE_GCS = 6
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_GENERIC = 0
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+MAV_AUTOPILOT_INVALID = 8
+MAV_AUTOPILOT_PX4 = 12
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_STATE_STANDBY = 3
+MAV_STATE_ACTIVE = 4
+MAV_COMP_ID_AUTOPILOT1 = 1
+MAV_COMP_ID_ONBOARD_COMPUTER = 191
+
+# MAV_SEVERITY (STATUSTEXT.severity)
+MAV_SEVERITY_CRITICAL = 2
+MAV_SEVERITY_ERROR = 3
+MAV_SEVERITY_WARNING = 4
+MAV_SEVERITY_NOTICE = 5
+MAV_SEVERITY_INFO = 6
+
+STATUSTEXT_MAX = 50
+"""STATUSTEXT.text holds 50 characters."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -93,7 +138,56 @@ class HighresImu:
     zgyro: float
 
 
-Message = (
+@dataclass(frozen=True, slots=True)
+class CommandLong:
+    """COMMAND_LONG (76): a command with seven float parameters (MAVLink command protocol)."""
+
+    target_system: int
+    target_component: int
+    command: int
+    confirmation: int
+    params: tuple[float, float, float, float, float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class CommandAck:
+    """COMMAND_ACK (77): the answer to a command (``result`` is a MAV_RESULT)."""
+
+    command: int
+    result: int
+    progress: int = 0
+    result_param2: int = 0
+    target_system: int = 0
+    target_component: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class StatusText:
+    """STATUSTEXT (253): a line of text for the ground station (at most 50 characters)."""
+
+    severity: int
+    text: str
+
+
+@dataclass(frozen=True, slots=True)
+class SetPositionTargetLocalNed:
+    """SET_POSITION_TARGET_LOCAL_NED (84): a position setpoint for GUIDED / OFFBOARD."""
+
+    time_boot_ms: int
+    target_system: int
+    target_component: int
+    coordinate_frame: int
+    type_mask: int
+    x: float
+    y: float
+    z: float
+    vx: float = 0.0
+    vy: float = 0.0
+    vz: float = 0.0
+    yaw: float = 0.0
+
+
+Telemetry = (
     Heartbeat
     | Attitude
     | LocalPositionNed
@@ -101,6 +195,9 @@ Message = (
     | PositionTargetLocalNed
     | HighresImu
 )
+"""The messages an autopilot streams."""
+
+Message = Telemetry | CommandLong | CommandAck | StatusText | SetPositionTargetLocalNed
 
 
 @dataclass(frozen=True, slots=True)

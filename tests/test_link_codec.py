@@ -15,6 +15,8 @@ from samples import SAMPLES, assert_same
 from companion import link
 from companion.messages import (
     Attitude,
+    CommandAck,
+    CommandLong,
     Heartbeat,
     HighresImu,
     LocalPositionNed,
@@ -22,6 +24,8 @@ from companion.messages import (
     PositionTargetLocalNed,
     Received,
     ServoOutputRaw,
+    SetPositionTargetLocalNed,
+    StatusText,
 )
 
 
@@ -248,12 +252,27 @@ def test_unknown_message_ids_are_skipped_and_counted() -> None:
 
 def test_messages_we_do_not_model_are_counted_as_other() -> None:
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
-    ack = mavlink2.MAVLink_command_ack_message(400, 0).pack(mav)
-    text = mavlink2.MAVLink_statustext_message(6, b"PreArm: hello").pack(mav)
+    status = mavlink2.MAVLink_sys_status_message(*([0] * 13)).pack(mav)
+    param = mavlink2.MAVLink_param_value_message(b"SR0_POSITION", 4.0, 9, 500, 1).pack(mav)
     frames = stream(SAMPLES[:2])
-    out, stats = parse_all(ack + frames[0] + text + frames[1])
+    out, stats = parse_all(status + frames[0] + param + frames[1])
     assert [type(r.message) for r in out] == [Heartbeat, Attitude]
     assert (stats.other, stats.frames, stats.messages) == (2, 4, 2)
+
+
+def test_command_protocol_messages_round_trip() -> None:
+    sent = [CommandLong(1, 1, 511, 2, (105.0, 4000.0, 0.0, 0.0, 0.0, 0.0, 0.0)),
+            CommandAck(511, 5, progress=40, target_system=7, target_component=191),
+            StatusText(6, "handover: ready"),
+            SetPositionTargetLocalNed(1234, 1, 1, 1, 0b110111111000, 1.5, -2.0, -3.25, yaw=0.5)]
+    data = b"".join(link.encode(m, system_id=7, component_id=191, seq=i) for i, m in enumerate(sent))
+    out, _ = parse_all(data)
+    assert [r.message for r in out] == sent
+
+
+def test_statustext_longer_than_50_bytes_is_cut_not_refused() -> None:
+    out, _ = parse_all(link.encode(StatusText(4, "x" * 80), system_id=1, component_id=1, seq=0))
+    assert out[0].message == StatusText(4, "x" * 50)
 
 
 def test_signed_mavlink2_frames_are_parsed() -> None:
