@@ -17,15 +17,32 @@ the CRC check and the unpacking.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import enum
 import re
 import struct
-from dataclasses import dataclass
+from collections.abc import AsyncIterator, Sequence
+from dataclasses import dataclass, field
 from typing import Any, assert_never
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from companion.errors import LinkError, TransportClosed
 from companion.messages import (
+    MAV_AUTOPILOT_INVALID,
+    MAV_CMD_SET_MESSAGE_INTERVAL,
+    MAV_COMP_ID_ONBOARD_COMPUTER,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_CANCELLED,
+    MAV_RESULT_DENIED,
+    MAV_RESULT_FAILED,
+    MAV_RESULT_IN_PROGRESS,
+    MAV_RESULT_TEMPORARILY_REJECTED,
+    MAV_RESULT_UNSUPPORTED,
+    MAV_STATE_ACTIVE,
+    MAV_TYPE_GCS,
+    MAV_TYPE_ONBOARD_CONTROLLER,
     MSG_ID_ATTITUDE,
     MSG_ID_COMMAND_ACK,
     MSG_ID_COMMAND_LONG,
@@ -50,19 +67,28 @@ from companion.messages import (
     SetPositionTargetLocalNed,
     StatusText,
 )
+from companion.transport import Transport, open_transport
 
 __all__ = [
     "MAGIC_V1",
     "MAGIC_V2",
     "MAX_FRAME_LEN",
     "SERVO_CHANNELS",
+    "CommandOutcome",
+    "CommandResult",
     "Encoder",
     "FrameDecoder",
+    "Link",
+    "LinkConfig",
+    "LinkNotice",
     "Parser",
     "ParserStats",
     "Skipped",
+    "StreamHealth",
+    "StreamRequest",
     "encode",
     "frame_length",
+    "load_signing_key",
 ]
 
 # ---------------------------------------------------------------------------------------------
@@ -279,11 +305,16 @@ class Encoder:
     MAVLink keeps one sequence counter per (system, component); use one Encoder per sender.
     """
 
-    def __init__(self, system_id: int, component_id: int) -> None:
+    def __init__(self, system_id: int, component_id: int, *, signing_key: bytes | None = None,
+                 link_id: int = 0) -> None:
         _check_id("system_id", system_id)
         _check_id("component_id", component_id)
         self._mav = mavlink2.MAVLink(file=None, srcSystem=system_id, srcComponent=component_id)
         self._seq = 0
+        if signing_key is not None:
+            _setup_signing(self._mav, signing_key)
+            self._mav.signing.sign_outgoing = True
+            self._mav.signing.link_id = link_id
 
     @property
     def system_id(self) -> int:
@@ -332,21 +363,77 @@ class Skipped(enum.Enum):
     """A message id not in the common dialect: its CRC cannot be checked."""
     CORRUPT = "corrupt"
     """Failed the CRC check, or a header that no sender writes."""
+    UNSIGNED = "unsigned"
+    """Signing is on and the frame is unsigned, signed with another key, or replayed."""
+
+
+_SIGNING_EPOCH_S = 1420070400  # 2015-01-01T00:00:00Z: the MAVLink signing timestamp's epoch
+
+
+def _setup_signing(mav: Any, key: bytes) -> None:
+    if len(key) != 32:
+        raise ValueError(f"signing key of {len(key)} bytes; expected 32")
+    import time
+
+    mav.signing.secret_key = bytearray(key)
+    # the protocol's timestamp is wall-clock time in 10 µs units (MAVLink signing spec)
+    mav.signing.timestamp = max(1, int((time.time() - _SIGNING_EPOCH_S) * 100_000))
+
+
+def load_signing_key(path: str) -> bytes:
+    """The 32-byte MAVLink 2 signing key in a key file: 64 hex digits, or a passphrase (its
+    SHA-256, as MAVProxy's ``signing setup`` makes it); :class:`LinkError` naming the file."""
+    import hashlib
+    from pathlib import Path
+
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise LinkError(f"signing key file {path}: {exc.strerror or exc}") from exc
+    text = raw.strip()
+    if not text:
+        raise LinkError(f"signing key file {path}: empty; expected 64 hex digits or a passphrase")
+    if len(raw) == 32 and not text.isascii():
+        return raw
+    if re.fullmatch(rb"[0-9a-fA-F]{64}", text):
+        return bytes.fromhex(text.decode())
+    return hashlib.sha256(text).digest()
 
 
 class FrameDecoder:
-    """Decodes one complete frame (exactly :func:`frame_length` bytes) into a message."""
+    """Decodes one complete frame (exactly :func:`frame_length` bytes) into a message.
 
-    def __init__(self) -> None:
+    With a ``signing_key``, only MAVLink 2 frames signed with that key (and a timestamp newer
+    than the sender's last) are accepted; every other frame is :attr:`Skipped.UNSIGNED`.
+    """
+
+    def __init__(self, *, signing_key: bytes | None = None) -> None:
         self._mav = mavlink2.MAVLink(file=None)
+        if signing_key is not None:
+            _setup_signing(self._mav, signing_key)
 
     def decode(self, frame: bytes | bytearray) -> Received | Skipped:
         """The message in ``frame`` with its sender's ids, or why there is none. Never raises."""
         if len(frame) < 3 or (frame[0] == MAGIC_V2 and frame[2] & ~_IFLAG_SIGNED):
             return Skipped.CORRUPT
+        signing = self._mav.signing
+        stream = None
+        if signing.secret_key is not None and frame[0] == MAGIC_V2 and frame[2] & _IFLAG_SIGNED \
+                and len(frame) >= _HEADER_V2 + _CHECKSUM + _SIGNATURE:
+            stream = (frame[-13], frame[5], frame[6])  # (link id, system, component)
+            before = signing.stream_timestamps.get(stream)
         try:
             msg = self._mav.decode(bytearray(frame))
-        except (mavlink2.MAVError, struct.error):
+        except mavlink2.MAVError as exc:
+            if stream is not None:
+                # pymavlink moves the stream's timestamp before it checks the signature: a forged
+                # frame with a future timestamp would then lock the real sender out. Undo it.
+                if before is None:
+                    signing.stream_timestamps.pop(stream, None)
+                else:
+                    signing.stream_timestamps[stream] = before
+            return Skipped.UNSIGNED if "signature" in str(exc) else Skipped.CORRUPT
+        except struct.error:
             return Skipped.CORRUPT
         if msg.get_msgId() == mavlink2.MAVLINK_MSG_ID_UNKNOWN:
             return Skipped.UNKNOWN_ID
@@ -371,6 +458,7 @@ class ParserStats:
     unknown_id: int = 0
     corrupt: int = 0
     garbage_bytes: int = 0
+    unsigned: int = 0
 
 
 class Parser:
@@ -387,8 +475,12 @@ class Parser:
     that time is ``MAVLink.decode`` (see ``test_parse_speed`` in tests/test_link_codec.py).
     """
 
-    def __init__(self) -> None:
-        self._decoder = FrameDecoder()
+    def __init__(self, *, signing_key: bytes | None = None) -> None:
+        self._decoder = FrameDecoder(signing_key=signing_key)
+        # the look-ahead for a valid frame checks CRCs only: a signature is checked once, when
+        # the frame is decoded (a second check would see a replayed timestamp)
+        self._probe = FrameDecoder() if signing_key is not None else self._decoder
+        self._unsigned = 0
         self._buf = bytearray()
         self._offset = 0  # stream position of self._buf[0]
         self._corrupt_until = 0  # stream position where the last corrupt frame ended
@@ -397,6 +489,8 @@ class Parser:
         self._unknown_id = 0
         self._corrupt = 0
         self._garbage = 0
+        #: set to a list to collect the bytes of every accepted frame (``companion record``)
+        self.frames: list[bytes] | None = None
 
     @property
     def stats(self) -> ParserStats:
@@ -408,6 +502,7 @@ class Parser:
             unknown_id=self._unknown_id,
             corrupt=self._corrupt,
             garbage_bytes=self._garbage,
+            unsigned=self._unsigned,
         )
 
     @property
@@ -444,12 +539,21 @@ class Parser:
             if isinstance(result, Received):
                 out.append(result)
                 self._messages += 1
+                if self.frames is not None:
+                    self.frames.append(bytes(buf[pos:end]))
             elif result is Skipped.OTHER:
                 self._other += 1
+                if self.frames is not None:
+                    self.frames.append(bytes(buf[pos:end]))
+            elif result is Skipped.UNSIGNED:
+                self._unsigned += 1
+                self._garbage += end - pos
             elif result is Skipped.UNKNOWN_ID and end == n:
                 break  # trusted only if a start byte follows: decide when the next byte comes
             elif result is Skipped.UNKNOWN_ID and buf[end] in (MAGIC_V1, MAGIC_V2):
                 self._unknown_id += 1
+                if self.frames is not None:
+                    self.frames.append(bytes(buf[pos:end]))
             else:
                 # Corrupt, or an unknown id followed by garbage. Resume one byte later, and count
                 # a corrupt frame once, not again for each start byte inside it.
@@ -471,8 +575,458 @@ class Parser:
             start = found.start()
             length = frame_length(buf, start)
             if length is not None and start + length <= len(buf):
-                result = self._decoder.decode(buf[start : start + length])
+                result = self._probe.decode(buf[start : start + length])
                 if isinstance(result, Received) or result is Skipped.OTHER:
                     return True
             pos = start + 1
         return False
+
+
+# ---------------------------------------------------------------------------------------------
+# The live link: identity, binding, streams, the command protocol
+# ---------------------------------------------------------------------------------------------
+
+
+class CommandResult(enum.Enum):
+    """How a command ended: the autopilot's MAV_RESULT, or why there was none."""
+
+    ACCEPTED = "accepted"
+    TEMPORARILY_REJECTED = "temporarily_rejected"
+    DENIED = "denied"
+    UNSUPPORTED = "unsupported"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+    IN_PROGRESS = "in_progress"  # still IN_PROGRESS when the wait ran out
+    TIMED_OUT = "timed_out"  # no COMMAND_ACK after every retry
+    NOT_BOUND = "not_bound"  # no autopilot to send it to yet
+
+    @property
+    def ok(self) -> bool:
+        return self is CommandResult.ACCEPTED
+
+
+_MAV_RESULTS = {
+    MAV_RESULT_ACCEPTED: CommandResult.ACCEPTED,
+    MAV_RESULT_TEMPORARILY_REJECTED: CommandResult.TEMPORARILY_REJECTED,
+    MAV_RESULT_DENIED: CommandResult.DENIED,
+    MAV_RESULT_UNSUPPORTED: CommandResult.UNSUPPORTED,
+    MAV_RESULT_FAILED: CommandResult.FAILED,
+    MAV_RESULT_CANCELLED: CommandResult.CANCELLED,
+}
+
+
+@dataclass(frozen=True, slots=True)
+class CommandOutcome:
+    """A command's end: the result, how many times it was sent, and how long it took."""
+
+    command: int
+    result: CommandResult
+    attempts: int
+    elapsed_s: float
+    progress: int = 0  # the last IN_PROGRESS percentage (0 when none)
+    result_param2: int = 0
+
+    @property
+    def ok(self) -> bool:
+        return self.result.ok
+
+    def describe(self) -> dict[str, object]:
+        """JSON-ready, for the event log."""
+        return {"command": self.command, "result": self.result.value, "attempts": self.attempts,
+                "elapsed_s": round(self.elapsed_s, 4), "progress": self.progress}
+
+
+@dataclass(frozen=True, slots=True)
+class StreamRequest:
+    """A stream the link asks for: a message id and the rate; ``required`` streams are reported
+    when they never come, optional ones once, as not available."""
+
+    msg_id: int
+    name: str
+    rate_hz: float
+    required: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class LinkConfig:
+    """The link's settings (validated at construction)."""
+
+    connection: str
+    system_id: int = 1
+    component_id: int = MAV_COMP_ID_ONBOARD_COMPUTER
+    target_system: int | None = None  # None: bind to the first autopilot heartbeat
+    target_component: int | None = None
+    streams: tuple[StreamRequest, ...] = ()
+    heartbeat_s: float = 1.0
+    command_timeout_s: float = 1.0  # per attempt
+    command_retries: int = 3  # resends after the first attempt
+    in_progress_timeout_s: float = 5.0  # how long to wait on IN_PROGRESS before giving up
+    stream_check_s: float = 1.0
+    stream_grace_s: float = 3.0  # after a request, before the rate is judged
+    stream_missing_s: float = 5.0  # a required stream silent this long is reported
+    lost_after_s: float = 2.0  # no message from the autopilot this long: link lost
+    queue: int = 20000  # received messages waiting for the consumer
+    signing_key: bytes | None = field(default=None, repr=False)  # MAVLink 2 signing: sign, reject unsigned
+
+    def __post_init__(self) -> None:
+        _check_id("system_id", self.system_id)
+        _check_id("component_id", self.component_id)
+        for name in ("target_system", "target_component"):
+            v = getattr(self, name)
+            if v is not None:
+                _check_id(name, v)
+        for name in ("heartbeat_s", "command_timeout_s", "in_progress_timeout_s", "stream_check_s",
+                     "stream_grace_s", "stream_missing_s", "lost_after_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and v > 0 and v < 3600):
+                raise ValueError(f"{name}={v!r}: expected seconds in (0, 3600)")
+        if not 0 <= self.command_retries <= 20:
+            raise ValueError(f"command_retries={self.command_retries}: expected 0..20")
+        if self.signing_key is not None and len(self.signing_key) != 32:
+            raise ValueError(f"signing_key of {len(self.signing_key)} bytes: expected 32")
+
+
+@dataclass(frozen=True, slots=True)
+class LinkNotice:
+    """Something the link noticed: ``kind`` is one of ``bound``, ``lost``, ``restored``,
+    ``stream_missing``, ``stream_restored``, ``stream_unavailable``, ``rate_requested``,
+    ``transport_closed``, ``transport_reopened``, ``other_sender``."""
+
+    kind: str
+    detail: dict[str, object]
+
+
+@dataclass
+class StreamHealth:
+    """What the link measures of one stream."""
+
+    request: StreamRequest
+    rate_hz: float = 0.0  # measured over the last window
+    last_mono: float | None = None  # monotonic time of the last message
+    requests: int = 0  # SET_MESSAGE_INTERVAL sent
+    requested_mono: float | None = None
+    missing: bool = False
+    count: int = 0
+
+
+class Link:
+    """One MAVLink link to one autopilot, as an async context manager.
+
+    Entering opens the transport (or takes the one given: a :func:`~companion.transport.pipe`
+    end in tests, the fake autopilot's socket...) and starts one background task running a
+    TaskGroup: the reader (bytes → :class:`Parser` → binding → the message queue and the
+    pending commands), the 1 Hz HEARTBEAT as an onboard controller, and the stream watcher
+    (asks for each stream with MAV_CMD_SET_MESSAGE_INTERVAL, measures the rate it gets, asks
+    again when it falls away, reports a stream that never comes). Leaving cancels it and
+    closes the transport.
+
+    Consumers read :meth:`messages` (the bound autopilot's messages, in arrival order, with
+    the monotonic arrival time) and :attr:`notices`; they send with :meth:`command` (the
+    MAVLink command protocol) and :meth:`send`.
+    """
+
+    def __init__(self, config: LinkConfig, transport: Transport | None = None) -> None:
+        self.config = config
+        self._transport = transport
+        self._own_transport = transport is None
+        self._encoder = Encoder(config.system_id, config.component_id, signing_key=config.signing_key)
+        self.parser = Parser(signing_key=config.signing_key)
+        self._queue: asyncio.Queue[tuple[float, Received]] = asyncio.Queue(config.queue)
+        self.notices: asyncio.Queue[LinkNotice] = asyncio.Queue(1000)
+        self.dropped = 0  # messages dropped because the consumer fell behind
+        self.notices_dropped = 0
+        self.ignored = 0  # messages from other senders
+        self.unbound = 0  # messages before an autopilot heartbeat bound the link
+        self.target: tuple[int, int] | None = (
+            (config.target_system, config.target_component if config.target_component is not None else 1)
+            if config.target_system is not None else None)
+        self._bind_component_open = config.target_component is None
+        self.heartbeat: Heartbeat | None = None
+        self.heartbeat_mono: float | None = None
+        self.last_rx_mono: float | None = None
+        self.connected = False  # messages from the autopilot within lost_after_s
+        self.streams = {s.msg_id: StreamHealth(s) for s in config.streams}
+        self._pending: dict[int, asyncio.Future[CommandAck]] = {}
+        self._locks: dict[int, asyncio.Lock] = {}
+        self._task: asyncio.Task[None] | None = None
+        self._window: dict[int, list[float]] = {s.msg_id: [] for s in config.streams}
+        self._other_senders: set[tuple[int, int]] = set()
+        self.tap: list[bytes] | None = None
+        self.sent = 0
+        self.send_failures = 0
+
+    # -- lifecycle --------------------------------------------------------------------------
+
+    async def __aenter__(self) -> Link:
+        if self._transport is None:
+            self._transport = await open_transport(self.config.connection)
+        self._task = asyncio.create_task(self._run(), name=f"link {self.config.connection}")
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+        if self._transport is not None and self._own_transport:
+            await self._transport.close()
+        for fut in self._pending.values():
+            if not fut.done():
+                fut.cancel()
+
+    @property
+    def transport(self) -> Transport:
+        assert self._transport is not None, "use the Link inside `async with`"
+        return self._transport
+
+    async def _run(self) -> None:
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(self._reader(), name="link reader")
+            tg.create_task(self._heartbeats(), name="link heartbeat")
+            tg.create_task(self._watch(), name="link streams")
+
+    # -- receiving --------------------------------------------------------------------------
+
+    async def messages(self) -> AsyncIterator[tuple[float, Received]]:
+        """The bound autopilot's messages, ``(monotonic arrival, message)``, forever."""
+        while True:
+            yield await self._queue.get()
+
+    def pending_messages(self) -> list[tuple[float, Received]]:
+        """Every message waiting in the queue, without waiting (may be empty)."""
+        out = []
+        while not self._queue.empty():
+            out.append(self._queue.get_nowait())
+        return out
+
+    async def _reader(self) -> None:
+        loop = asyncio.get_running_loop()
+        backoff = 0.5
+        while True:
+            try:
+                data = await self.transport.recv()
+            except TransportClosed as exc:
+                if not self._own_transport:
+                    raise
+                self._notice("transport_closed", {"reason": str(exc)})
+                self.connected = False
+                await self._reopen(backoff)
+                backoff = min(backoff * 2, 10.0)
+                continue
+            backoff = 0.5
+            now = loop.time()
+            if self.tap is not None:
+                self.parser.frames = self.tap
+            for rx in self.parser.feed(data):
+                self._received(now, rx)
+
+    async def _reopen(self, wait_s: float) -> None:
+        with contextlib.suppress(TransportClosed, LinkError):
+            await self.transport.close()
+        while True:
+            await asyncio.sleep(wait_s)
+            try:
+                self._transport = await open_transport(self.config.connection)
+            except LinkError as exc:
+                wait_s = min(wait_s * 2, 10.0)
+                self._notice("transport_closed", {"reason": str(exc), "retry_s": wait_s})
+                continue
+            self._notice("transport_reopened", {"connection": self.config.connection})
+            return
+
+    def _received(self, now: float, rx: Received) -> None:
+        m = rx.message
+        if not self._accepts(rx):
+            return
+        self.last_rx_mono = now
+        if not self.connected:
+            self.connected = True
+            self._notice("restored" if self.heartbeat is not None else "bound",
+                         {"system_id": rx.system_id, "component_id": rx.component_id})
+        if isinstance(m, Heartbeat):
+            self.heartbeat, self.heartbeat_mono = m, now
+        elif isinstance(m, CommandAck):
+            ours = m.target_system in (0, self.config.system_id) and \
+                m.target_component in (0, self.config.component_id)
+            fut = self._pending.get(m.command)
+            if ours and fut is not None and not fut.done():
+                fut.set_result(m)
+            return
+        msg_id = _MSG_IDS.get(type(m))
+        if msg_id is not None and msg_id in self.streams:
+            h = self.streams[msg_id]
+            h.last_mono = now
+            h.count += 1
+            self._window[msg_id].append(now)
+        if self._queue.full():
+            self._queue.get_nowait()  # the oldest goes: the consumer has fallen behind
+            self.dropped += 1
+        self._queue.put_nowait((now, rx))
+
+    def _accepts(self, rx: Received) -> bool:
+        key = (rx.system_id, rx.component_id)
+        if self.target is None:
+            m = rx.message
+            if isinstance(m, Heartbeat) and m.autopilot != MAV_AUTOPILOT_INVALID and m.type not in (
+                    MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER):
+                self.target = key
+                self._bind_component_open = False
+                return True
+            self.unbound += 1
+            return False
+        if self._bind_component_open and rx.system_id == self.target[0] and isinstance(
+                rx.message, Heartbeat) and rx.message.autopilot != MAV_AUTOPILOT_INVALID:
+            self.target = key  # a configured system id, the component taken from its heartbeat
+            self._bind_component_open = False
+        if key == self.target:
+            return True
+        self._ignore(key)
+        return False
+
+    def _ignore(self, key: tuple[int, int]) -> None:
+        self.ignored += 1
+        if self.target is not None and key not in self._other_senders and len(self._other_senders) < 64:
+            self._other_senders.add(key)
+            self._notice("other_sender", {"system_id": key[0], "component_id": key[1]})
+
+    def _notice(self, kind: str, detail: dict[str, object]) -> None:
+        try:
+            self.notices.put_nowait(LinkNotice(kind, detail))
+        except asyncio.QueueFull:
+            self.notices_dropped += 1
+
+    # -- sending ----------------------------------------------------------------------------
+
+    async def send(self, message: Message) -> bool:
+        """Send one message as our component; False (and counted) when the transport failed."""
+        try:
+            await self.transport.send(self._encoder.encode(message))
+        except (TransportClosed, OSError):
+            self.send_failures += 1
+            return False
+        self.sent += 1
+        return True
+
+    async def _heartbeats(self) -> None:
+        hb = Heartbeat(MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE)
+        loop = asyncio.get_running_loop()
+        while True:
+            await self.send(hb)
+            now = loop.time()
+            if self.connected and self.last_rx_mono is not None and \
+                    now - self.last_rx_mono > self.config.lost_after_s:
+                self.connected = False
+                self._notice("lost", {"silent_s": round(now - self.last_rx_mono, 3)})
+            await asyncio.sleep(min(self.config.heartbeat_s, self.config.lost_after_s / 4))
+
+    async def command(self, command: int, params: Sequence[float] = (), *,
+                      timeout_s: float | None = None, retries: int | None = None) -> CommandOutcome:
+        """Send COMMAND_LONG to the bound autopilot and wait for its COMMAND_ACK.
+
+        Each attempt waits ``timeout_s`` (default: the config's) for the ACK; without one the
+        command is sent again with ``confirmation`` incremented, ``retries`` times at most. An
+        ACK with MAV_RESULT_IN_PROGRESS stops the resending and extends the wait, up to the
+        config's ``in_progress_timeout_s``. One command id is outstanding at a time (MAVLink
+        keys ACKs by command id): a second call with the same id waits for the first.
+        Never raises for what the autopilot does; the result says what happened.
+        """
+        cfg = self.config
+        timeout = cfg.command_timeout_s if timeout_s is None else timeout_s
+        tries = cfg.command_retries if retries is None else retries
+        p = tuple(float(x) for x in params) + (0.0,) * (7 - len(params))
+        if len(p) != 7:
+            raise ValueError(f"command {command}: {len(params)} params; expected at most 7")
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        if self.target is None:
+            return CommandOutcome(command, CommandResult.NOT_BOUND, 0, 0.0)
+        lock = self._locks.setdefault(command, asyncio.Lock())
+        async with lock:
+            attempts, progress, heard_progress = 0, 0, False
+            for confirmation in range(tries + 1):
+                fut: asyncio.Future[CommandAck] = loop.create_future()
+                self._pending[command] = fut
+                try:
+                    await self.send(CommandLong(self.target[0], self.target[1], command,
+                                                confirmation % 256, p))
+                    attempts += 1
+                    deadline = loop.time() + timeout
+                    while True:
+                        try:
+                            async with asyncio.timeout_at(deadline):
+                                ack = await fut
+                        except TimeoutError:
+                            break
+                        if ack.result == MAV_RESULT_IN_PROGRESS:
+                            # the autopilot has it: stop resending, wait for the final ACK
+                            heard_progress, progress = True, ack.progress
+                            deadline = t0 + cfg.in_progress_timeout_s
+                            fut = loop.create_future()
+                            self._pending[command] = fut
+                            continue
+                        result = _MAV_RESULTS.get(ack.result, CommandResult.FAILED)
+                        return CommandOutcome(command, result, attempts, loop.time() - t0,
+                                              ack.progress, ack.result_param2)
+                finally:
+                    self._pending.pop(command, None)
+                if heard_progress:
+                    return CommandOutcome(command, CommandResult.IN_PROGRESS, attempts,
+                                          loop.time() - t0, progress)
+            return CommandOutcome(command, CommandResult.TIMED_OUT, attempts, loop.time() - t0)
+
+    # -- streams ----------------------------------------------------------------------------
+
+    async def request_stream(self, s: StreamRequest) -> CommandOutcome:
+        """Ask for one stream at its rate (MAV_CMD_SET_MESSAGE_INTERVAL, interval in µs)."""
+        h = self.streams.setdefault(s.msg_id, StreamHealth(s))
+        self._window.setdefault(s.msg_id, [])
+        h.requests += 1
+        h.requested_mono = asyncio.get_running_loop().time()
+        interval = 1e6 / s.rate_hz if s.rate_hz > 0 else -1.0
+        out = await self.command(MAV_CMD_SET_MESSAGE_INTERVAL, (float(s.msg_id), interval))
+        self._notice("rate_requested", {"stream": s.name, "rate_hz": s.rate_hz, **out.describe()})
+        return out
+
+    async def _watch(self) -> None:
+        cfg = self.config
+        loop = asyncio.get_running_loop()
+        span = max(2.0, 2 * cfg.stream_check_s)
+        while True:
+            await asyncio.sleep(cfg.stream_check_s)
+            now = loop.time()
+            for msg_id, h in self.streams.items():
+                w = self._window[msg_id]
+                while w and w[0] < now - span:
+                    w.pop(0)
+                h.rate_hz = len(w) / span
+            if self.target is None or not self.connected:
+                continue
+            asks = []
+            for msg_id, h in self.streams.items():
+                s = h.request
+                judged = h.requested_mono is not None and now - h.requested_mono > cfg.stream_grace_s
+                if h.requested_mono is None or (judged and h.rate_hz < 0.5 * s.rate_hz):
+                    asks.append(s)
+                silent = h.last_mono is None or now - h.last_mono > cfg.stream_missing_s
+                if judged and silent and not h.missing and h.requests >= 2:
+                    h.missing = True
+                    self._notice("stream_missing" if s.required else "stream_unavailable",
+                                 {"stream": s.name, "msg_id": msg_id, "requests": h.requests})
+                elif h.missing and not silent:
+                    h.missing = False
+                    self._notice("stream_restored", {"stream": s.name, "rate_hz": round(h.rate_hz, 1)})
+            for s in asks:
+                if not s.required and self.streams[s.msg_id].missing and \
+                        self.streams[s.msg_id].requests >= 3:
+                    continue  # an optional stream the autopilot does not have: stop asking
+                await self.request_stream(s)
+
+
+_MSG_IDS: dict[type, int] = {
+    Attitude: MSG_ID_ATTITUDE,
+    LocalPositionNed: MSG_ID_LOCAL_POSITION_NED,
+    HighresImu: MSG_ID_HIGHRES_IMU,
+    ServoOutputRaw: MSG_ID_SERVO_OUTPUT_RAW,
+    PositionTargetLocalNed: MSG_ID_POSITION_TARGET_LOCAL_NED,
+    Heartbeat: MSG_ID_HEARTBEAT,
+}

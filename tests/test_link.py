@@ -1,0 +1,365 @@
+"""The live link: binding, identity, the command protocol and stream requests, against a scripted
+autopilot speaking real MAVLink bytes (in memory, and over real UDP sockets)."""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+
+import pytest
+
+from companion.errors import LinkError
+from companion.link import (
+    CommandResult,
+    Encoder,
+    Link,
+    LinkConfig,
+    Parser,
+    StreamRequest,
+    load_signing_key,
+)
+from companion.messages import (
+    MAV_AUTOPILOT_ARDUPILOTMEGA,
+    MAV_AUTOPILOT_INVALID,
+    MAV_CMD_DO_GRIPPER,
+    MAV_CMD_SET_MESSAGE_INTERVAL,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_DENIED,
+    MAV_RESULT_IN_PROGRESS,
+    MAV_TYPE_GCS,
+    MAV_TYPE_ONBOARD_CONTROLLER,
+    Attitude,
+    CommandAck,
+    CommandLong,
+    Heartbeat,
+    Received,
+)
+from companion.transport import Transport, open_transport, pipe
+
+HB = Heartbeat(13, MAV_AUTOPILOT_ARDUPILOTMEGA, 0x89, 5, 4)
+FAST = dict(command_timeout_s=0.15, command_retries=2, in_progress_timeout_s=0.8, stream_check_s=0.2,
+            stream_grace_s=0.5, stream_missing_s=0.6, lost_after_s=0.5, heartbeat_s=0.2)
+
+Handler = Callable[[Received], Awaitable[None]]
+
+
+class Peer:
+    """A scripted autopilot on the other end of a transport: records what it receives."""
+
+    def __init__(self, transport: Transport, system_id: int = 1, component_id: int = 1) -> None:
+        self.t = transport
+        self.enc = Encoder(system_id, component_id)
+        self.parser = Parser()
+        self.received: list[Received] = []
+        self.on_command: Callable[[CommandLong, Received], list[CommandAck]] = \
+            lambda c, rx: [CommandAck(c.command, MAV_RESULT_ACCEPTED, 0, 0, rx.system_id, rx.component_id)]
+
+    async def send(self, *messages: object, encoder: Encoder | None = None) -> None:
+        for m in messages:
+            await self.t.send((encoder or self.enc).encode(m))  # type: ignore[arg-type]
+
+    async def serve(self) -> None:
+        while True:
+            data = await self.t.recv()
+            for rx in self.parser.feed(data):
+                self.received.append(rx)
+                if isinstance(rx.message, CommandLong):
+                    for ack in self.on_command(rx.message, rx):
+                        await self.send(ack)
+
+    def commands(self, command: int | None = None) -> list[CommandLong]:
+        return [r.message for r in self.received if isinstance(r.message, CommandLong)
+                and (command is None or r.message.command == command)]
+
+
+async def _with_link(body: Callable[[Link, Peer], Awaitable[None]], **config: object) -> None:
+    a, b = pipe()
+    peer = Peer(b)
+    cfg = LinkConfig("pipe", **{**FAST, **config})  # type: ignore[arg-type]
+    async with Link(cfg, a) as link:
+        task = asyncio.create_task(peer.serve())
+        try:
+            await body(link, peer)
+        finally:
+            task.cancel()
+
+
+async def _until(cond: Callable[[], bool], timeout: float = 5.0) -> None:
+    async with asyncio.timeout(timeout):
+        while not cond():
+            await asyncio.sleep(0.01)
+
+
+def test_binds_to_the_first_autopilot_heartbeat_and_ignores_other_senders() -> None:
+    async def body(link: Link, peer: Peer) -> None:
+        gcs = Encoder(255, 190)
+        await peer.send(Heartbeat(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, 4), encoder=gcs)
+        await peer.send(Attitude(1, 0, 0, 0, 0, 0, 0))  # telemetry before any heartbeat: not bound yet
+        await peer.send(HB, Attitude(2, 0.5, 0, 0, 0, 0, 0))
+        await peer.send(Attitude(3, 0.2, 0, 0, 0, 0, 0), encoder=Encoder(7, 1))  # another vehicle
+        await peer.send(Attitude(4, 0.3, 0, 0, 0, 0, 0), encoder=gcs)  # spoofed telemetry from the GCS
+        await _until(lambda: link.ignored >= 2 and link.unbound >= 2)
+        got = [rx.message for _, rx in link.pending_messages()]
+        assert got == [HB, Attitude(2, 0.5, 0, 0, 0, 0, 0)]
+        assert link.target == (1, 1)
+        assert link.heartbeat == HB and link.connected
+
+    asyncio.run(_with_link(body))
+
+
+def test_a_configured_system_id_is_the_only_one_bound() -> None:
+    async def body(link: Link, peer: Peer) -> None:
+        await peer.send(HB)  # system 1: not the configured one
+        await peer.send(HB, Attitude(9, 0, 0, 0, 0, 0, 0), encoder=Encoder(42, 1))
+        await _until(lambda: link.connected)
+        assert link.target == (42, 1)
+        assert [rx.system_id for _, rx in link.pending_messages()] == [42, 42]
+
+    asyncio.run(_with_link(body, target_system=42))
+
+
+def test_sends_heartbeats_as_an_onboard_controller_component_191() -> None:
+    async def body(link: Link, peer: Peer) -> None:
+        await _until(lambda: sum(isinstance(r.message, Heartbeat) for r in peer.received) >= 3)
+        hb = next(r for r in peer.received if isinstance(r.message, Heartbeat))
+        assert (hb.system_id, hb.component_id) == (5, 191)
+        assert isinstance(hb.message, Heartbeat)
+        assert (hb.message.type, hb.message.autopilot) == (MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID)
+
+    asyncio.run(_with_link(body, system_id=5))
+
+
+def test_command_accepted_on_the_first_attempt() -> None:
+    async def body(link: Link, peer: Peer) -> None:
+        await peer.send(HB)
+        await _until(lambda: link.connected)
+        out = await link.command(MAV_CMD_DO_GRIPPER, (1, 0))
+        assert out.result is CommandResult.ACCEPTED and out.attempts == 1
+        cmd = peer.commands(MAV_CMD_DO_GRIPPER)[0]
+        assert (cmd.target_system, cmd.target_component, cmd.confirmation) == (1, 1, 0)
+        assert cmd.params[:2] == (1.0, 0.0)
+
+    asyncio.run(_with_link(body))
+
+
+def test_command_without_ack_is_resent_with_confirmation_incremented_then_times_out() -> None:
+    async def body(link: Link, peer: Peer) -> None:
+        peer.on_command = lambda c, rx: []
+        await peer.send(HB)
+        await _until(lambda: link.connected)
+        out = await link.command(MAV_CMD_DO_GRIPPER, (1, 0))
+        assert out.result is CommandResult.TIMED_OUT and out.attempts == 3
+        assert [c.confirmation for c in peer.commands(MAV_CMD_DO_GRIPPER)] == [0, 1, 2]
+
+    asyncio.run(_with_link(body))
+
+
+def test_command_acked_only_on_a_retry_succeeds() -> None:
+    async def body(link: Link, peer: Peer) -> None:
+        peer.on_command = lambda c, rx: [CommandAck(c.command, MAV_RESULT_ACCEPTED, 0, 0, 1, 191)] \
+            if c.confirmation >= 1 else []
+        await peer.send(HB)
+        await _until(lambda: link.connected)
+        out = await link.command(MAV_CMD_DO_GRIPPER, (1, 0))
+        assert out.result is CommandResult.ACCEPTED and out.attempts == 2
+
+    asyncio.run(_with_link(body))
+
+
+def test_in_progress_stops_resending_and_waits_for_the_final_ack() -> None:
+    async def body(link: Link, peer: Peer) -> None:
+        async def later(c: CommandLong) -> None:
+            await asyncio.sleep(0.4)  # longer than one attempt's timeout
+            await peer.send(CommandAck(c.command, MAV_RESULT_ACCEPTED, 100, 0, 1, 191))
+
+        def answer(c: CommandLong, rx: Received) -> list[CommandAck]:
+            asyncio.get_running_loop().create_task(later(c))
+            return [CommandAck(c.command, MAV_RESULT_IN_PROGRESS, 10, 0, 1, 191)]
+
+        peer.on_command = answer
+        await peer.send(HB)
+        await _until(lambda: link.connected)
+        out = await link.command(MAV_CMD_DO_GRIPPER, (1, 0))
+        assert out.result is CommandResult.ACCEPTED and out.attempts == 1
+        assert len(peer.commands(MAV_CMD_DO_GRIPPER)) == 1
+
+    asyncio.run(_with_link(body))
+
+
+def test_in_progress_forever_ends_as_in_progress_after_the_limit() -> None:
+    async def body(link: Link, peer: Peer) -> None:
+        peer.on_command = lambda c, rx: [CommandAck(c.command, MAV_RESULT_IN_PROGRESS, 50, 0, 1, 191)]
+        await peer.send(HB)
+        await _until(lambda: link.connected)
+        out = await link.command(MAV_CMD_DO_GRIPPER, (1, 0))
+        assert out.result is CommandResult.IN_PROGRESS and out.progress == 50
+        assert 0.7 < out.elapsed_s < 2.0
+
+    asyncio.run(_with_link(body))
+
+
+def test_denied_and_acks_for_someone_else_are_told_apart() -> None:
+    async def body(link: Link, peer: Peer) -> None:
+        # an ACK addressed to another component first (a GCS's command), then ours
+        peer.on_command = lambda c, rx: [CommandAck(c.command, MAV_RESULT_ACCEPTED, 0, 0, 255, 190),
+                                         CommandAck(c.command, MAV_RESULT_DENIED, 0, 0, 1, 191)]
+        await peer.send(HB)
+        await _until(lambda: link.connected)
+        out = await link.command(MAV_CMD_DO_GRIPPER, (1, 0))
+        assert out.result is CommandResult.DENIED
+
+    asyncio.run(_with_link(body))
+
+
+def test_a_command_before_any_autopilot_is_not_sent() -> None:
+    async def body(link: Link, peer: Peer) -> None:
+        out = await link.command(MAV_CMD_DO_GRIPPER, (1, 0))
+        assert out.result is CommandResult.NOT_BOUND
+        assert peer.commands() == []
+
+    asyncio.run(_with_link(body))
+
+
+def test_streams_are_requested_at_their_rates_and_asked_again_when_they_fall_away() -> None:
+    streams = (StreamRequest(30, "ATTITUDE", 50.0), StreamRequest(105, "HIGHRES_IMU", 200.0))
+
+    async def body(link: Link, peer: Peer) -> None:
+        await peer.send(HB)
+        await _until(lambda: len(peer.commands(MAV_CMD_SET_MESSAGE_INTERVAL)) >= 2)
+        asks = {int(c.params[0]): c.params[1] for c in peer.commands(MAV_CMD_SET_MESSAGE_INTERVAL)}
+        assert asks == {30: pytest.approx(20000.0), 105: pytest.approx(5000.0)}
+
+        async def attitude_at(hz: float, seconds: float) -> None:
+            for i in range(int(hz * seconds)):
+                await peer.send(HB if i % 20 == 0 else Attitude(i, 0, 0, 0, 0, 0, 0))
+                await asyncio.sleep(1 / hz)
+
+        await attitude_at(50, 1.0)
+        n = len(peer.commands(MAV_CMD_SET_MESSAGE_INTERVAL))
+        # the rate falls to 5 Hz (a GCS reset it): the link asks again for ATTITUDE
+        await attitude_at(5, 1.6)
+        again = [int(c.params[0]) for c in peer.commands(MAV_CMD_SET_MESSAGE_INTERVAL)[n:]]
+        assert 30 in again
+        kinds = [n.kind for n in _drain(link)]
+        assert "stream_missing" in kinds  # HIGHRES_IMU never came
+
+    asyncio.run(_with_link(body, streams=streams))
+
+
+def _drain(link: Link) -> list:  # type: ignore[type-arg]
+    out = []
+    while not link.notices.empty():
+        out.append(link.notices.get_nowait())
+    return out
+
+
+def test_link_lost_and_restored_are_noticed() -> None:
+    async def body(link: Link, peer: Peer) -> None:
+        await peer.send(HB)
+        await _until(lambda: link.connected)
+        await _until(lambda: not link.connected, timeout=3.0)  # silent for more than lost_after_s
+        await peer.send(HB)
+        await _until(lambda: link.connected)
+        kinds = [n.kind for n in _drain(link)]
+        assert kinds[:3] == ["bound", "lost", "restored"]
+
+    asyncio.run(_with_link(body))
+
+
+def test_over_real_udp_sockets() -> None:
+    async def main() -> None:
+        listen = await open_transport("udpin:127.0.0.1:0")
+        port = listen.local_address[1]  # type: ignore[attr-defined]
+        autopilot = await open_transport(f"udpout:127.0.0.1:{port}")
+        peer = Peer(autopilot)
+        task = asyncio.create_task(peer.serve())
+        cfg = LinkConfig(f"udpin:127.0.0.1:{port}", **FAST)  # type: ignore[arg-type]
+        try:
+            async with Link(cfg, listen) as link:
+                await peer.send(HB)
+                await _until(lambda: link.connected)
+                out = await link.command(MAV_CMD_DO_GRIPPER, (1, 0))
+                assert out.ok
+                await _until(lambda: any(isinstance(r.message, Heartbeat) for r in peer.received))
+        finally:
+            task.cancel()
+            await autopilot.close()
+            await listen.close()
+
+    asyncio.run(main())
+
+
+def test_a_tcp_link_reconnects_after_the_server_goes_away() -> None:
+    async def main() -> None:
+        server = await open_transport("tcpin:127.0.0.1:0")
+        port = server.local_address[1]  # type: ignore[attr-defined]
+        cfg = LinkConfig(f"tcp:127.0.0.1:{port}", **FAST)  # type: ignore[arg-type]
+        async with Link(cfg) as link:
+            peer = Peer(server)
+            task = asyncio.create_task(peer.serve())
+            await _until(lambda: any(isinstance(r.message, Heartbeat) for r in peer.received))
+            await peer.send(HB)
+            await _until(lambda: link.connected)
+            task.cancel()
+            await server.close()  # the autopilot goes away
+            await _until(lambda: any(n.kind == "transport_closed" for n in _drain(link)))
+            server = await open_transport(f"tcpin:127.0.0.1:{port}")  # and comes back
+            peer = Peer(server)
+            task = asyncio.create_task(peer.serve())
+            await _until(lambda: any(isinstance(r.message, Heartbeat) for r in peer.received), timeout=15)
+            task.cancel()
+        await server.close()
+
+    asyncio.run(main())
+
+
+KEY = bytes(range(32))
+
+
+def test_signing_signs_what_we_send_and_rejects_unsigned_and_wrongly_signed_packets() -> None:
+    async def body(link: Link, peer: Peer) -> None:
+        peer.parser = Parser(signing_key=KEY)  # the autopilot checks our signatures
+        unsigned, wrong = Encoder(1, 1), Encoder(1, 1, signing_key=bytes(32))
+        signed = Encoder(1, 1, signing_key=KEY)
+        await peer.send(HB, Attitude(1, 0, 0, 0, 0, 0, 0), encoder=unsigned)
+        await peer.send(HB, Attitude(2, 0, 0, 0, 0, 0, 0), encoder=wrong)
+        await _until(lambda: link.parser.stats.unsigned >= 4)
+        assert not link.connected and link.pending_messages() == []
+        await peer.send(HB, Attitude(3, 0.5, 0, 0, 0, 0, 0), encoder=signed)
+        await _until(lambda: link.connected)
+        assert [rx.message for _, rx in link.pending_messages()] == [HB, Attitude(3, 0.5, 0, 0, 0, 0, 0)]
+        # our heartbeats pass the autopilot's signature check
+        await _until(lambda: any(isinstance(r.message, Heartbeat) for r in peer.received))
+        # a replayed signed frame (same timestamp) is rejected too
+        frame = signed.encode(Attitude(4, 0, 0, 0, 0, 0, 0))
+        await peer.t.send(frame)
+        await peer.t.send(frame)
+        await _until(lambda: link.parser.stats.unsigned >= 5)
+        assert [rx.message.time_boot_ms for _, rx in link.pending_messages()] == [4]  # type: ignore[union-attr]
+
+    asyncio.run(_with_link(body, signing_key=KEY))
+
+
+def test_signing_key_files(tmp_path: Path) -> None:
+    hexfile = tmp_path / "hex.key"
+    hexfile.write_text(KEY.hex() + "\n")
+    assert load_signing_key(str(hexfile)) == KEY
+    phrase = tmp_path / "phrase.key"
+    phrase.write_text("correct horse battery staple\n")
+    assert load_signing_key(str(phrase)) == hashlib.sha256(b"correct horse battery staple").digest()
+    with pytest.raises(LinkError, match="empty"):
+        (tmp_path / "empty.key").write_text("  \n")
+        load_signing_key(str(tmp_path / "empty.key"))
+    with pytest.raises(LinkError, match=r"missing\.key"):
+        load_signing_key(str(tmp_path / "missing.key"))
+
+
+def test_a_forged_frame_with_a_future_timestamp_does_not_lock_the_autopilot_out() -> None:
+    parser = Parser(signing_key=KEY)
+    forger = Encoder(1, 1, signing_key=bytes(32))
+    forger._mav.signing.timestamp += 10**12  # far in the future
+    assert parser.feed(forger.encode(HB)) == []
+    real = Encoder(1, 1, signing_key=KEY)
+    assert [rx.message for rx in parser.feed(real.encode(HB))] == [HB]
