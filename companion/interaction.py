@@ -1,0 +1,182 @@
+"""One vehicle's detection path: telemetry in, interactions found out.
+
+:class:`DetectionPath` joins the :class:`~companion.pipeline.FeaturePipeline` (align → features
+→ TID) to one :class:`~companion.detector.Detector` per model (steps → LSTM → decision), resets
+every detector's state when hover is declared (paper §4), and reports each detection as a
+:class:`Finding` with the time its run of high probability began (where the interaction
+started: the service holds the vehicle at the position it had then). The live service and
+``companion replay`` both use it, so a log replays exactly as it was flown. Pure: no clock, no
+I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.detector import Detector
+from companion.errors import ModelError
+from companion.messages import Received
+from companion.model import Model
+from companion.pipeline import FeatureBatch, FeaturePipeline
+from companion.profile import Profile
+from companion.tid import FEATURES
+
+__all__ = ["DetectionPath", "Finding"]
+
+Array = NDArray[np.float64]
+
+ONSET_P = 0.5
+"""The probability above which a run counts as the start of an interaction (for the onset)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Finding:
+    """A detection: which ISP, when (autopilot µs of the last TID sample used), P, and the
+    autopilot time at which P last rose above :data:`ONSET_P` before it."""
+
+    isp: str
+    time_us: float
+    p: float
+    onset_us: float
+
+    @property
+    def time_boot_ms(self) -> int:
+        return int(self.time_us // 1000)
+
+
+class _Tracked:
+    def __init__(self, model: Model) -> None:
+        self.detector = Detector(model)
+        self.detector.trace = []
+        self.run_start_us = math.nan
+        self.pulled: list[tuple[Array, Array]] = []  # (step times, P) since the last pull began
+
+    def push(self, batch: FeatureBatch) -> list[Finding]:
+        det = self.detector
+        found = det.push(batch)
+        out: list[Finding] = []
+        trace, det.trace = det.trace or [], []
+        times = np.concatenate([t for t, _ in trace]) if trace else np.zeros(0)
+        probs = np.concatenate([p for _, p in trace]) if trace else np.zeros(0)
+        if len(times):
+            self.pulled.append((times, probs))
+        k = 0
+        for d in found:
+            # the onset: the first step of the run of P > ONSET_P that ends in this detection
+            while k < len(times) and times[k] <= d.time_us:
+                self._step(float(times[k]), float(probs[k]))
+                k += 1
+            onset = self.run_start_us if math.isfinite(self.run_start_us) else d.time_us
+            out.append(Finding(det.model.card.isp, d.time_us, d.p, onset))
+        for i in range(k, len(times)):
+            self._step(float(times[i]), float(probs[i]))
+        return out
+
+    def _step(self, t: float, p: float) -> None:
+        if p > ONSET_P:
+            if not math.isfinite(self.run_start_us):
+                self.run_start_us = t
+        else:
+            self.run_start_us = math.nan
+
+    def reset(self) -> None:
+        self.detector.reset()
+        self.run_start_us = math.nan
+
+
+class DetectionPath:
+    """Telemetry → findings, for one airframe and one or more models (one per ISP).
+
+    Every model must have been trained in the TID that ``base`` defines, at the same TID rate,
+    with the same transform variants (:class:`ModelError` otherwise).
+    """
+
+    def __init__(self, airframe: Profile, base: Profile, models: Sequence[Model]) -> None:
+        if not models:
+            raise ValueError("DetectionPath needs at least one model")
+        first = models[0].card
+        for m in models:
+            m.check_tid(base)
+            m.check_features(FEATURES)
+            if not math.isclose(m.card.tid_rate_hz, first.tid_rate_hz) or \
+                    m.card.tid_variants != first.tid_variants:
+                raise ModelError(m.path, f"TID rate {m.card.tid_rate_hz:g} Hz / variants "
+                                         f"{m.card.tid_variants} differ from {models[0].path}'s; "
+                                         "models run together must share one TID")
+        isps = [m.card.isp for m in models]
+        if len(set(isps)) != len(isps):
+            raise ModelError(models[-1].path, f"two models for the same ISP ({', '.join(isps)}); "
+                                              "expected one per ISP")
+        self.airframe, self.base, self.models = airframe, base, tuple(models)
+        self.pipeline = FeaturePipeline(airframe, base, first.tid_rate_hz,
+                                        dict(first.tid_variants))  # type: ignore[arg-type]
+        self._tracked = [_Tracked(m) for m in models]
+        self._reset_for: int | None = None
+        self.samples = 0  # TID samples processed
+        #: the feature batches the last :meth:`pull` processed (read-only; for plots, analysis)
+        self.last_batches: list[FeatureBatch] = []
+
+    @property
+    def hovering(self) -> bool:
+        """Whether the hover latch has declared hover (the references are known)."""
+        return self.pipeline.hover.hovering
+
+    @property
+    def declared_at_us(self) -> int | None:
+        """Autopilot time at which hover was last declared."""
+        d = self.pipeline.hover.declared_at_us
+        return None if d is None else int(d)
+
+    @property
+    def last_p(self) -> dict[str, float]:
+        """The last probability of each model, by ISP (NaN before its first step)."""
+        return {t.detector.model.card.isp: t.detector.last_p for t in self._tracked}
+
+    @property
+    def last_steps(self) -> dict[str, tuple[Array, Array]]:
+        """Each model's detector steps of the last :meth:`pull`, by ISP: (autopilot µs, P)."""
+        def cat(parts: list[Array]) -> Array:
+            return np.concatenate(parts) if parts else np.zeros(0)
+
+        return {t.detector.model.card.isp: (cat([a for a, _ in t.pulled]), cat([p for _, p in t.pulled]))
+                for t in self._tracked}
+
+    def push(self, rx: Received) -> None:
+        """One message off the link (or a log): only the bound autopilot's are used."""
+        self.pipeline.push(rx)
+
+    def pull(self) -> list[Finding]:
+        """Process what the pushed messages completed; the detections, in time order."""
+        out: list[Finding] = []
+        self.last_batches = self.pipeline.pull()
+        for t in self._tracked:
+            t.pulled = []
+        for batch in self.last_batches:
+            declared = self.pipeline.hover.declared_at_us
+            if declared is not None and declared != self._reset_for and len(batch) \
+                    and batch.time_us[0] > declared:
+                self._reset_for = int(declared)
+                for t in self._tracked:
+                    t.reset()  # paper §4: the state is reset when hover is declared
+            self.samples += len(batch)
+            for t in self._tracked:
+                out.extend(t.push(batch))
+        out.sort(key=lambda f: f.time_us)
+        return out
+
+    def reset(self) -> None:
+        """Forget every detector's state."""
+        for t in self._tracked:
+            t.reset()
+
+    def relatch(self) -> None:
+        """A new payload: forget the hover references (the mass changed) and every detector's
+        state; hover is declared again once the vehicle has settled."""
+        self.pipeline.hover.reset()
+        self._reset_for = None
+        self.reset()
