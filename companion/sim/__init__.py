@@ -10,6 +10,27 @@ telemetry logs (:mod:`~companion.sim.tlogfile`), training datasets
 (:mod:`~companion.sim.cli`). Start with :func:`simulate`; docs/simulator.md explains it all.
 """
 
-from companion.sim.scenarios import INTERACTIONS, SCENARIOS, Interaction, SimResult, parse_scenario, simulate
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from companion.sim.scenarios import (
+        INTERACTIONS,
+        SCENARIOS,
+        Interaction,
+        SimResult,
+        parse_scenario,
+        simulate,
+    )
 
 __all__ = ["INTERACTIONS", "SCENARIOS", "Interaction", "SimResult", "parse_scenario", "simulate"]
+
+
+def __getattr__(name: str) -> Any:
+    # Lazy: `companion <anything>` registers the sim command without importing scipy.signal.
+    if name in __all__:
+        from companion.sim import scenarios
+
+        return getattr(scenarios, name)
+    raise AttributeError(f"module 'companion.sim' has no attribute {name!r}")
