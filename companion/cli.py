@@ -151,69 +151,81 @@ def write_feature_csv(path: Path, fb: FeatureBatch) -> None:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    """What the foundation does today, end to end: simulate, align, features, TID."""
-    from companion.messages import Received
-    from companion.pipeline import FeaturePipeline, concat
+    """The service against the built-in fake autopilot: a pull is released, wind and pushes are not."""
+    import asyncio
+
+    return asyncio.run(_demo(args))
+
+
+async def _demo(args: argparse.Namespace) -> int:
+    import asyncio
+    import contextlib
+    import tempfile
+
+    from companion.link import Link
+    from companion.model import load_model
     from companion.profile import load_profile
-    from companion.sim import simulate
+    from companion.service import Service, ServiceConfig
+    from companion.sim.serve import FakeAutopilot, ServeConfig
+    from companion.transport import open_transport
 
     base = load_profile(_default_base())
     name = args.airframe
     path = Path(name) if name.endswith((".yaml", ".yml")) or "/" in name else \
         Path(_default_base()).with_name(name + ".yaml")
     air = load_profile(path)
-    print(f"handover-companion demo: {air.name} hovering, a person pulls the payload down once.")
-    r = simulate(air, "sdp", args.seed, duration_s=12.0)
-    it = r.interactions[0]
-    print(f"  simulator: {len(r.messages)} MAVLink messages in {r.duration_s:g} s "
-          f"(ATTITUDE, LOCAL_POSITION_NED, HIGHRES_IMU, SERVO_OUTPUT_RAW, ...); the pull lasts "
-          f"{it.t_end - it.t_start:.2f} s from t = {it.t_start:.2f} s")
-    pipe = FeaturePipeline(air, base)
-    fb = concat(pipe.run(Received(1, 1, m) for _, m in r.messages))
-    t = (fb.time_us - r.boot_offset_us) / 1e6
-    if pipe.hover.declared_at_us is not None:
-        print(f"  hover declared at t = {(pipe.hover.declared_at_us - r.boot_offset_us) / 1e6:.2f} s")
-    inside = (t >= it.t_start) & (t <= it.t_end + 1.0)
-    rb = simulate(base, "sdp", args.seed, duration_s=12.0)  # the same person on the base
-    fbb = concat(FeaturePipeline(base, base).run(Received(1, 1, m) for _, m in rb.messages))
-    tb = (fbb.time_us - rb.boot_offset_us) / 1e6
-    inside_b = (tb >= it.t_start) & (tb <= it.t_end + 1.0)
-    print(f"  {'feature':<8} {air.name + ' (measured)':>22} {'in the TID':>12} "
-          f"{'same pull on ' + base.name:>26}")
-    for name, unit in (("e_z", "m"), ("acc_norm", "m/s²"), ("tilt", "rad")):
-        phys, tid = fb.physical[name], fb.tid[name]
-        print(f"  {name:<8} {np.nanmax(phys[inside]):17.3f} {unit:<4} {np.nanmax(tid[inside]):7.3f} "
-              f"{unit:<4} {np.nanmax(fbb.physical[name][inside_b]):21.3f} {unit}")
     model_dir = Path(_default_base()).parent.parent / "models" / "sdp"
-    if not (model_dir / "model.json").exists():
-        print(f"  no detector at {model_dir}: train one with `companion train --isp sdp --out {model_dir}`")
-        return 0
-    from companion.detector import Detector
-    from companion.model import load_model
-
     model = load_model(model_dir)
-    model.check_tid(base)
-    c = model.card
-    print(f"  detector: {model_dir.name} (LSTM {'→'.join(map(str, c.architecture.lstm))}, "
-          f"{c.rate_hz:g} Hz steps, P > {c.threshold:g} for {c.persistence_s * 1e3:g} ms)")
-    for scenario, what in (("sdp", "the pull"), ("push+knock", "pushes and a knock"),
-                           ("wind", "a windy hover")):
-        run = r if scenario == "sdp" else simulate(air, scenario, args.seed, duration_s=12.0)
-        det = Detector(model)
-        live = FeaturePipeline(air, base)
-        fired = []
-        for chunk in live.stream((Received(1, 1, m) for _, m in run.messages), every=16):
-            for b in chunk:  # a few messages at a time, as from the link
-                fired.extend(det.push(b))
-        times = [(d.time_us - run.boot_offset_us) / 1e6 for d in fired]
-        if scenario == "sdp" and times:
-            print(f"  {what}: DETECTED at t = {times[0]:.2f} s, {times[0] - it.t_start:.2f} s after the grab")
-        elif scenario == "sdp":
-            print(f"  {what}: missed")
+    events_root = Path(tempfile.mkdtemp(prefix="handover-demo-"))
+    print(f"handover-companion demo: the service (model {model_dir.name}) against the built-in fake "
+          f"{air.autopilot} autopilot flying a {air.name}, over UDP on 127.0.0.1.\n"
+          f"Release: {air.release.method}; hold: {air.hold.method}. Events are logged in {events_root}.")
+    show = {"state", "detection", "gate", "command", "ack", "released", "error", "autopilot"}
+    outcome = {}
+    for scenario, seed, what in ((args.scenario, args.seed, "a person pulls the payload down"),
+                                 ("wind+push", args.seed, "wind at 5 m/s with gusts, and pushes")):
+        print(f"\n=== {what} ({scenario}) ===", flush=True)
+        listen = await open_transport("udpin:127.0.0.1:0")
+        port = listen.local_address[1]  # type: ignore[attr-defined]
+        out = await open_transport(f"udpout:127.0.0.1:{port}")
+        fake = FakeAutopilot(ServeConfig(profile=air, scenario=scenario, seed=seed, duration_s=14.0,
+                                         wind_m_s=5.0 if "wind" in scenario else None,
+                                         takeoff_s=args.takeoff, ground_s=1.0), out)
+        cfg = ServiceConfig(connection=f"udpin:127.0.0.1:{port}", airframe=air, base=base, models=(model,),
+                            events_dir=events_root / scenario.replace("+", "-"), echo="text",
+                            echo_kinds=frozenset(show))
+        service = Service(cfg, link=Link(cfg.link_config(), listen))
+        svc = asyncio.create_task(service.run(), name="service")
+        fly = asyncio.create_task(fake.run(), name="fake autopilot")
+        while not fly.done():
+            await asyncio.sleep(0.1)
+            while not fake.journal.empty():
+                rec = fake.journal.get_nowait()
+                if rec.kind in ("ack", "scenario", "event") and "SET_MESSAGE_INTERVAL" not in rec.text:
+                    print(f"           autopilot  t={rec.time_boot_ms / 1000:.3f}s {rec.text}", flush=True)
+            if service.handovers:
+                await asyncio.sleep(0.3)
+                break
+        for task in (fly, svc):
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        await out.close()
+        await listen.close()
+        outcome[scenario] = service
+        script = fake.script
+        if scenario == args.scenario:
+            pull = script.interactions[0] if script is not None and script.interactions else None
+            f = service.findings[0] if service.findings else None
+            if pull is not None and f is not None and "released" in service.history:
+                print(f"--> detected {(f.time_boot_ms - pull.boot_ms) / 1000:.2f} s after the pull began, "
+                      f"held, released ({air.release.method} acknowledged)")
+            else:
+                print(f"--> NOT released (states: {' → '.join(service.history)})")
         else:
-            print(f"  {what}: {'no detection (right)' if not times else 'FALSE detection at ' + str(times)}")
-    print("  hold and release: not yet (the service is the next issue).")
-    return 0
+            print("--> no release (right)" if "released" not in service.history else "--> FALSE RELEASE")
+    ok = "released" in outcome[args.scenario].history and "released" not in outcome["wind+push"].history
+    return 0 if ok else 1
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -245,10 +257,21 @@ def build_parser() -> argparse.ArgumentParser:
     from companion.train.cli import register as register_train
     register_train(sub)
 
+    from companion.runcli import register as register_run
+    register_run(sub)
+
+    from companion.health import register as register_health
+    register_health(sub)
+
+    from companion.replay import register as register_replay
+    register_replay(sub)
+
     p = sub.add_parser("demo", help="run the service against the built-in simulated autopilot")
     p.add_argument("--airframe", default="f550-hexa",
                    help="a shipped airframe's name or a profile path (default %(default)s)")
-    p.add_argument("--seed", type=int, default=3)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--scenario", default="sdp", help="the interaction to fly (default sdp)")
+    p.add_argument("--takeoff", type=float, default=3.0, help="seconds of climb before the hover (default 3)")
     p.set_defaults(func=_cmd_demo)
     return parser
 

@@ -61,6 +61,11 @@ class Steps:
         self._count = 0
         self._fresh = True
 
+    @property
+    def needed(self) -> int:
+        """TID samples still needed to complete the block in progress (the next step)."""
+        return self.decimation - self._count
+
     def push(self, batch: FeatureBatch) -> list[Segment]:
         return self.push_arrays(batch.time_us, np.column_stack([batch.tid[f] for f in self.features])
                                 if len(batch) else np.zeros((0, len(self.features))), batch.segment_start)

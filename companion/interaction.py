@@ -150,6 +150,15 @@ class DetectionPath:
         """One message off the link (or a log): only the bound autopilot's are used."""
         self.pipeline.push(rx)
 
+    def pull_due(self) -> bool:
+        """Whether a :meth:`pull` now could complete a detector step (and so a detection).
+
+        The live service pulls only then: the aligner, features and TID run on a block of
+        samples at a time instead of on each datagram, and no detection comes any later.
+        """
+        need = min(t.detector.steps.needed for t in self._tracked)
+        return self.pipeline.aligner.ready_ticks() >= need
+
     def pull(self) -> list[Finding]:
         """Process what the pushed messages completed; the detections, in time order."""
         out: list[Finding] = []

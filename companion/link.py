@@ -752,6 +752,7 @@ class Link:
         self._window: dict[int, list[float]] = {s.msg_id: [] for s in config.streams}
         self._other_senders: set[tuple[int, int]] = set()
         self.tap: list[bytes] | None = None
+        self._wake = asyncio.Event()
         self.sent = 0
         self.send_failures = 0
 
@@ -841,6 +842,7 @@ class Link:
         self.last_rx_mono = now
         if not self.connected:
             self.connected = True
+            self._wake.set()  # ask for the streams now, not at the next check
             self._notice("restored" if self.heartbeat is not None else "bound",
                          {"system_id": rx.system_id, "component_id": rx.component_id})
         if isinstance(m, Heartbeat):
@@ -992,7 +994,10 @@ class Link:
         loop = asyncio.get_running_loop()
         span = max(2.0, 2 * cfg.stream_check_s)
         while True:
-            await asyncio.sleep(cfg.stream_check_s)
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(cfg.stream_check_s):
+                    await self._wake.wait()
+            self._wake.clear()
             now = loop.time()
             for msg_id, h in self.streams.items():
                 w = self._window[msg_id]

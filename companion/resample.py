@@ -225,6 +225,16 @@ class Aligner:
 
     # ----------------------------------------------------------------- output
 
+    def ready_ticks(self) -> int:
+        """How many ticks :meth:`pull` could emit now, at most (cheap: no arrays are built).
+        Large when the clock has not started yet, so that the first pull is not held back."""
+        if any(not self._t[s] for s in REQUIRED):
+            return 0
+        if self._next_tick is None:
+            return 1 << 30
+        ready_until = min(self._t[s][-1] for s in REQUIRED)
+        return max(0, math.floor(ready_until / self.period_us + 1e-9) - self._next_tick + 1)
+
     def pull(self) -> list[AlignedBatch]:
         """Every tick that can be computed now, as batches of consecutive ticks."""
         if any(not self._t[s] for s in REQUIRED):

@@ -131,6 +131,9 @@ def test_tid_apply_without_telemetry_names_what_is_missing(tmp_path: Path,
 
 
 def test_demo_takes_a_profile_path(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["demo", "--airframe", str(AIRFRAMES / "qdrone-base.yaml")]) == 0
+    # the whole demo: the service against the fake autopilot, a pull released, wind and pushes not
+    assert main(["demo", "--airframe", str(AIRFRAMES / "qdrone-base.yaml"), "--takeoff", "1"]) == 0
     out = capsys.readouterr().out
-    assert "qdrone-base hovering" in out and "e_z" in out
+    assert "fake px4 autopilot flying a qdrone-base" in out
+    assert "ack DO_GRIPPER: ACCEPTED" in out and "held, released (gripper acknowledged)" in out
+    assert "--> no release (right)" in out

@@ -116,7 +116,7 @@ def test_unknown_ids_and_unmodelled_messages_are_counted_and_skipped(tmp_path: P
     body = bytes([2, 0, 0, 0, 1, 1]) + (0x012345).to_bytes(3, "little") + b"\x01\x02"
     unknown = b"\xfd" + body + struct.pack("<H", mavlink2.x25crc(body + b"\x00").crc)
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
-    text = mavlink2.MAVLink_statustext_message(6, b"PreArm: hello").pack(mav)
+    text = mavlink2.MAVLink_sys_status_message(*([0] * 13)).pack(mav)  # a message we do not model
     path = tmp_path / "a.tlog"
     with TlogWriter(path) as writer:
         writer.write(T0, SAMPLES[0], system_id=1, component_id=1)

@@ -1,0 +1,707 @@
+"""The service: telemetry in, a detected interaction, a hold, a release, and a record of it all.
+
+One :class:`Service` runs one vehicle, as one ``asyncio.TaskGroup`` of named tasks:
+
+- **link**: :class:`~companion.link.Link` (heartbeat, binding, streams, commands);
+- **pipeline**: the bound autopilot's messages → :class:`~companion.interaction.DetectionPath`
+  (align → features → TID → steps → LSTM → decision), in the batches the socket delivers;
+  the latest state (armed, mode, height, speed, tilt, freshness) for the gate;
+- **supervisor**: the state machine, every 50 ms, and the health it publishes;
+- **actions**: the handover, one at a time: gate → hold → release → give control back;
+- **events**: every event to the JSONL log (fsynced), STATUSTEXT and MQTT, in order;
+- **mqtt** (when configured) and the **enable/disable** commands it brings.
+
+States, each change an event::
+
+    waiting_for_autopilot → on_ground → airborne → hover_settling → ready
+    ready → detected → holding → releasing → released → (enable: re-grab) → hover_settling
+
+Safety gate, checked at the detection, before any command: armed; in a mode the profile
+allows; above its minimum height; hovering when the interaction began (speed and tilt inside
+the profile's limits for its settle time, at the detection's onset: a pull itself moves the
+vehicle); every required stream fresh; the link up; detection enabled; the payload held. A
+failed check is an event naming it, and nothing is sent.
+
+Choices (documented, not accidental): a hold that the autopilot does not acknowledge aborts the
+handover (no release without a hold); a release that fails is retried ``release_attempts``
+times and then reported as critical, with the payload still held and the service ready again;
+a failure to write the event log is reported (health, STATUSTEXT, MQTT) but does not stop the
+service from protecting the payload, nor from releasing it to a deliberate pull.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import os
+import signal
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from companion import vehicle
+from companion.errors import ConfigError
+from companion.events import Event, EventLog
+from companion.health import write_status
+from companion.interaction import DetectionPath, Finding
+from companion.link import (
+    CommandOutcome,
+    CommandResult,
+    Link,
+    LinkConfig,
+    LinkNotice,
+    StreamHealth,
+    StreamRequest,
+)
+from companion.messages import (
+    MAV_CMD_DO_GRIPPER,
+    MAV_CMD_DO_REPOSITION,
+    MAV_CMD_DO_SET_MODE,
+    MAV_CMD_DO_SET_SERVO,
+    MAV_SEVERITY_CRITICAL,
+    MAV_SEVERITY_ERROR,
+    MAV_SEVERITY_INFO,
+    MAV_SEVERITY_NOTICE,
+    MAV_SEVERITY_WARNING,
+    MSG_ID_ATTITUDE,
+    MSG_ID_HIGHRES_IMU,
+    MSG_ID_LOCAL_POSITION_NED,
+    MSG_ID_POSITION_TARGET_LOCAL_NED,
+    MSG_ID_SERVO_OUTPUT_RAW,
+    STATUSTEXT_MAX,
+    Attitude,
+    Heartbeat,
+    LocalPositionNed,
+    SetPositionTargetLocalNed,
+    StatusText,
+)
+from companion.model import Model
+from companion.profile import Profile
+from companion.sdnotify import Notifier
+
+if TYPE_CHECKING:
+    from companion.mqtt import MqttConfig, MqttPublisher
+
+__all__ = ["STATES", "Service", "ServiceConfig"]
+
+STATES = ("waiting_for_autopilot", "on_ground", "airborne", "hover_settling", "ready", "detected",
+          "holding", "releasing", "released")
+REQUIRED_STREAMS = {MSG_ID_ATTITUDE: "ATTITUDE", MSG_ID_LOCAL_POSITION_NED: "LOCAL_POSITION_NED",
+                    MSG_ID_HIGHRES_IMU: "HIGHRES_IMU"}
+MAV_FRAME_LOCAL_NED = 1
+ONSET_LOOKBACK_S = 1.5
+_POSITION_ONLY = 0b0000_1101_1111_1000  # SET_POSITION_TARGET type_mask: use x, y, z (and yaw)
+_SEVERITIES = {"debug": MAV_SEVERITY_INFO, "info": MAV_SEVERITY_INFO, "notice": MAV_SEVERITY_NOTICE,
+               "warning": MAV_SEVERITY_WARNING, "error": MAV_SEVERITY_ERROR,
+               "critical": MAV_SEVERITY_CRITICAL}
+
+
+@dataclass(frozen=True, slots=True)
+class ServiceConfig:
+    """Everything ``companion run`` was told; checked by :meth:`Service.check`."""
+
+    connection: str
+    airframe: Profile
+    base: Profile
+    models: tuple[Model, ...]
+    events_dir: Path
+    vehicle: str = ""
+    mqtt: MqttConfig | None = None
+    dry_run: bool = False
+    require_enable: bool = False
+    system_id: int = 1
+    target_system: int | None = None
+    status_file: Path | None = None
+    stale_s: float = 0.5  # a required stream older than this fails the gate
+    release_attempts: int = 3
+    statustext: bool = True
+    link: LinkConfig | None = None  # overrides the link settings built from the profile
+    signing_key: bytes | None = field(default=None, repr=False)  # MAVLink 2 signing
+    echo: str = ""  # "text" or "json": print every event on stdout as well (the terminal, journald)
+    echo_kinds: frozenset[str] | None = None  # only these kinds (default: all)
+
+    def link_config(self) -> LinkConfig:
+        if self.link is not None:
+            return self.link
+        s = self.airframe.streams
+        streams = tuple(r for r in (
+            StreamRequest(MSG_ID_ATTITUDE, "ATTITUDE", s.attitude_hz),
+            StreamRequest(MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED", s.local_position_ned_hz),
+            StreamRequest(MSG_ID_HIGHRES_IMU, "HIGHRES_IMU", s.highres_imu_hz),
+            StreamRequest(MSG_ID_SERVO_OUTPUT_RAW, "SERVO_OUTPUT_RAW", s.servo_output_raw_hz, required=False),
+            StreamRequest(MSG_ID_POSITION_TARGET_LOCAL_NED, "POSITION_TARGET_LOCAL_NED",
+                          s.position_target_local_ned_hz, required=False),
+        ) if r.rate_hz > 0)
+        return LinkConfig(self.connection, system_id=self.system_id, target_system=self.target_system,
+                          streams=streams, signing_key=self.signing_key)
+
+
+@dataclass
+class VehicleState:
+    """The latest of what the autopilot says, with monotonic arrival times."""
+
+    heartbeat: Heartbeat | None = None
+    flavour: vehicle.Flavour | None = None
+    position: LocalPositionNed | None = None
+    attitude: Attitude | None = None
+    last: dict[int, float] = field(default_factory=dict)  # msg id → monotonic arrival
+    settled_since_us: float | None = None  # autopilot time since which it has hovered
+    history: deque[tuple[float, bool, LocalPositionNed]] = field(default_factory=lambda: deque(maxlen=2000))
+
+    @property
+    def armed(self) -> bool:
+        return self.heartbeat is not None and vehicle.is_armed(self.heartbeat)
+
+    @property
+    def mode(self) -> str:
+        if self.heartbeat is None or self.flavour is None:
+            return "UNKNOWN"
+        return vehicle.mode_name(self.flavour, self.heartbeat.custom_mode)
+
+    @property
+    def height_m(self) -> float:
+        return -self.position.z if self.position is not None else math.nan
+
+
+class Service:
+    """One vehicle's handover service (see the module docstring)."""
+
+    def __init__(self, config: ServiceConfig, *, link: Link | None = None,
+                 notifier: Notifier | None = None) -> None:
+        self.config = config
+        self.name = config.vehicle or config.airframe.name
+        self.check()
+        self.path = DetectionPath(config.airframe, config.base, config.models)
+        self.log = EventLog(config.events_dir, vehicle=self.name)
+        self.link = link or Link(config.link_config())
+        self.notifier = notifier or Notifier()
+        self.mqtt: MqttPublisher | None = None
+        if config.mqtt is not None:
+            from companion.mqtt import MqttPublisher
+
+            self.mqtt = MqttPublisher(config.mqtt)
+        self.state = "waiting_for_autopilot"
+        self.enabled = not config.require_enable
+        self.vehicle = VehicleState()
+        self.findings: list[Finding] = []
+        self.history: list[str] = [self.state]
+        self._events: asyncio.Queue[Event] = asyncio.Queue(10000)
+        self.events_dropped = 0
+        self._handover: asyncio.Queue[Finding] = asyncio.Queue(1)
+        self._regrab = asyncio.Event()
+        self._found_mono = math.nan
+        self._reboots = 0
+        self.handovers = 0  # completed: released and control given back
+        self.started = asyncio.Event()
+        self.flavour_mismatch: str | None = None
+        self.last_outcomes: list[tuple[str, CommandOutcome]] = []
+
+    def check(self) -> None:
+        """:class:`ConfigError` for a configuration that cannot work, before anything starts."""
+        c, air = self.config, self.config.airframe
+        if c.require_enable and (c.mqtt is None or not c.mqtt.commands):
+            raise ConfigError("--require-enable needs a way to enable: --mqtt with the command topic "
+                              "(the enable/disable commands arrive there)")
+        if air.release.method == "dynamixel":
+            raise ConfigError(f"{air.path}: release.method dynamixel: a Dynamixel servo on the companion's "
+                              "own port is not supported by this version; use gripper or servo")
+        if air.hold.method == "offboard":
+            raise ConfigError(f"{air.path}: hold.method offboard: PX4 OFFBOARD needs a continuous setpoint "
+                              "stream, not supported by this version; use loiter or reposition")
+        if not c.models:
+            raise ConfigError("no --model given: expected at least one detector model folder")
+
+    # -- running ----------------------------------------------------------------------------
+
+    async def run(self) -> None:
+        """Run until cancelled (SIGINT/SIGTERM in ``companion run``)."""
+        self.emit("started", {"vehicle": self.name, "airframe": self.config.airframe.name,
+                              "connection": self.config.connection,
+                              "models": [m.card.isp for m in self.config.models],
+                              "dry_run": self.config.dry_run, "enabled": self.enabled,
+                              "pid": os.getpid()}, severity="notice")
+        try:
+            async with self.link, asyncio.TaskGroup() as tg:
+                tg.create_task(self._events_task(), name="events")
+                tg.create_task(self._pipeline_task(), name="pipeline")
+                tg.create_task(self._supervisor_task(), name="supervisor")
+                tg.create_task(self._actions_task(), name="actions")
+                tg.create_task(self._notices_task(), name="link notices")
+                if self.mqtt is not None:
+                    tg.create_task(self.mqtt.run(), name="mqtt")
+                    tg.create_task(self._commands_task(), name="mqtt commands")
+                self.notifier.ready(f"state {self.state}")
+                self.started.set()
+        finally:
+            self.notifier.stopping()
+            self._drain_events_sync()
+            self.log.write(Event("stopped", {"state": self.state}, severity="notice"))
+            self.log.close()
+
+    # -- events -----------------------------------------------------------------------------
+
+    def emit(self, kind: str, detail: dict[str, Any], *, severity: str = "info",
+             time_boot_ms: int | None = None, text: str | None = None) -> None:
+        """Queue an event for the log, MQTT and (with ``text``) the ground station."""
+        if text is not None:
+            detail = {**detail, "text": text}
+        try:
+            self._events.put_nowait(Event(kind, detail, time_boot_ms, severity))
+        except asyncio.QueueFull:
+            self.events_dropped += 1
+
+    async def _events_task(self) -> None:
+        while True:
+            ev = await self._events.get()
+            record = await asyncio.to_thread(self.log.write, ev)
+            if self.config.echo and (self.config.echo_kinds is None or ev.kind in self.config.echo_kinds):
+                print(_echo(record, ev, self.config.echo), flush=True)
+            if self.mqtt is not None:
+                self.mqtt.publish_event(record)
+            text = ev.detail.get("text")
+            if self.config.statustext and isinstance(text, str):
+                await self.link.send(StatusText(_SEVERITIES.get(ev.severity, MAV_SEVERITY_INFO),
+                                                ("HC " + text)[:STATUSTEXT_MAX]))
+
+    def _drain_events_sync(self) -> None:
+        while not self._events.empty():
+            self.log.write(self._events.get_nowait())
+
+    # -- state ------------------------------------------------------------------------------
+
+    def _set_state(self, state: str, why: str, **detail: Any) -> None:
+        if state == self.state:
+            return
+        before, self.state = self.state, state
+        self.history.append(state)
+        self.emit("state", {"from": before, "to": state, "why": why, **detail},
+                  severity="notice", time_boot_ms=self._now_boot_ms(), text=f"{state}: {why}"[:45])
+        if self.mqtt is not None:
+            self.mqtt.publish_state(self._state_record())
+
+    def _state_record(self) -> dict[str, Any]:
+        v = self.vehicle
+        return {"state": self.state, "enabled": self.enabled, "armed": v.armed, "mode": v.mode,
+                "flavour": v.flavour, "height_m": _round(v.height_m), "link": self.link.connected}
+
+    def _now_boot_ms(self) -> int | None:
+        p = self.vehicle.position
+        return p.time_boot_ms if p is not None else None
+
+    # -- pipeline ---------------------------------------------------------------------------
+
+    async def _pipeline_task(self) -> None:
+        async for first in self.link.messages():
+            batch = [first, *self.link.pending_messages()]
+            for mono, rx in batch:
+                self._observe(mono, rx)
+                self.path.push(rx)
+            if self.path.pull_due():
+                for f in self.path.pull():
+                    self._found(f)
+
+    def _observe(self, mono: float, rx: Any) -> None:
+        m, v = rx.message, self.vehicle
+        if isinstance(m, Heartbeat):
+            self._heartbeat(m)
+        elif isinstance(m, LocalPositionNed):
+            v.position = m
+            self._settle(m)
+        elif isinstance(m, Attitude):
+            v.attitude = m
+        msg_id = _msg_id(m)
+        if msg_id is not None:
+            v.last[msg_id] = mono
+
+    def _heartbeat(self, hb: Heartbeat) -> None:
+        v = self.vehicle
+        flavour = vehicle.flavour_of(hb.autopilot)
+        if v.flavour is None and flavour is not None:
+            v.flavour = flavour
+            pinned = self.config.airframe.autopilot
+            if pinned != "auto" and pinned != flavour:
+                self.flavour_mismatch = f"the profile pins {pinned}, the autopilot says {flavour}"
+                self.emit("error", {"what": "autopilot flavour mismatch", "profile": pinned,
+                                    "heartbeat": flavour}, severity="error",
+                          text=f"profile is {pinned}, autopilot {flavour}")
+            else:
+                self.emit("autopilot", {"flavour": flavour, "mav_type": hb.type,
+                                        "mode": vehicle.mode_name(flavour, hb.custom_mode)})
+        before = v.heartbeat
+        v.heartbeat = hb
+        if before is not None and v.flavour is not None and before.custom_mode != hb.custom_mode:
+            self.emit("mode", {"from": vehicle.mode_name(v.flavour, before.custom_mode), "to": v.mode})
+        if before is not None and vehicle.is_armed(before) != vehicle.is_armed(hb):
+            self.emit("armed" if vehicle.is_armed(hb) else "disarmed", {}, severity="notice")
+
+    def _settle(self, p: LocalPositionNed) -> None:
+        v, s = self.vehicle, self.config.airframe.safety
+        att = v.attitude
+        speed = math.sqrt(p.vx ** 2 + p.vy ** 2 + p.vz ** 2)
+        tilt = _tilt_deg(att) if att is not None else math.inf
+        ok = speed <= s.max_speed_m_s and tilt <= s.max_tilt_deg and -p.z >= s.min_height_m and v.armed
+        t_us = p.time_boot_ms * 1000.0
+        if ok:
+            if v.settled_since_us is None or (v.history and t_us < v.history[-1][0]):
+                v.settled_since_us = t_us
+        else:
+            v.settled_since_us = None
+        settled = v.settled_since_us is not None and t_us - v.settled_since_us >= s.hover_settle_s * 1e6
+        v.history.append((t_us, settled, p))
+
+    def _hovering_at(self, t_us: float) -> tuple[bool, LocalPositionNed | None]:
+        """Whether the vehicle was hovering (settled for the profile's settle time) within
+        :data:`ONSET_LOOKBACK_S` before autopilot time ``t_us``, and the position of the last
+        such sample: where the interaction began. The onset of a detection lags the first touch
+        (P rises while the pull is under way, when the vehicle may already be moving)."""
+        latest: LocalPositionNed | None = None
+        for t, settled, p in reversed(self.vehicle.history):
+            if t > t_us:
+                continue
+            if latest is None:
+                latest = p
+            if t < t_us - ONSET_LOOKBACK_S * 1e6:
+                break
+            if settled:
+                return True, p
+        return False, latest
+
+    def _found(self, f: Finding) -> None:
+        self.findings.append(f)
+        detail = {"isp": f.isp, "p": round(f.p, 4), "onset_ms": int(f.onset_us // 1000),
+                  "state": self.state}
+        if self.state != "ready":
+            self.emit("detection", {**detail, "acted": False, "why": f"state is {self.state}"},
+                      time_boot_ms=f.time_boot_ms)
+            return
+        try:
+            self._handover.put_nowait(f)
+        except asyncio.QueueFull:
+            self.emit("detection", {**detail, "acted": False, "why": "a handover is in progress"},
+                      time_boot_ms=f.time_boot_ms)
+            return
+        self._found_mono = asyncio.get_running_loop().time()
+        self._set_state("detected", f"{f.isp} p={f.p:.2f}")
+        self.emit("detection", {**detail, "acted": True}, time_boot_ms=f.time_boot_ms,
+                  severity="notice", text=f"{f.isp.upper()} detected p={f.p:.2f}")
+
+    # -- the gate ---------------------------------------------------------------------------
+
+    def gate(self, f: Finding | None = None) -> list[str]:
+        """The failed checks (empty: a release may go ahead)."""
+        c, s, v = self.config, self.config.airframe.safety, self.vehicle
+        failed = []
+        now = asyncio.get_running_loop().time()
+        if not self.link.connected:
+            failed.append("link down")
+        if self.flavour_mismatch:
+            failed.append(f"autopilot flavour mismatch ({self.flavour_mismatch})")
+        if not v.armed:
+            failed.append("not armed")
+        if v.mode not in s.allowed_modes:
+            failed.append(f"mode {v.mode} not allowed (allowed: {', '.join(s.allowed_modes)})")
+        if not v.height_m >= s.min_height_m:
+            failed.append(f"height {_round(v.height_m)} m below {s.min_height_m:g} m")
+        for msg_id, name in REQUIRED_STREAMS.items():
+            t = v.last.get(msg_id)
+            if t is None or now - t > c.stale_s:
+                failed.append(f"{name} stale")
+        if f is not None:
+            hovering, _ = self._hovering_at(f.onset_us)
+            if not hovering:
+                failed.append("not hovering when the interaction began")
+        if not self.enabled:
+            failed.append("detection disabled")
+        return failed
+
+    def _telemetry_healthy(self) -> bool:
+        now = asyncio.get_running_loop().time()
+        return self.link.connected and all(
+            (t := self.vehicle.last.get(i)) is not None and now - t <= max(self.config.stale_s, 1.0)
+            for i in REQUIRED_STREAMS)
+
+    # -- supervisor -------------------------------------------------------------------------
+
+    async def _supervisor_task(self) -> None:
+        loop = asyncio.get_running_loop()
+        watchdog = self.notifier.watchdog_interval_s
+        last_dog = last_status = 0.0
+        healthy_before: bool | None = None
+        while True:
+            await asyncio.sleep(0.05)
+            now = loop.time()
+            self._advance()
+            healthy = self._telemetry_healthy()
+            if healthy != healthy_before:
+                if healthy_before is not None or healthy:
+                    self.emit("health", {"telemetry": "healthy" if healthy else "unhealthy",
+                                         "release": "enabled" if healthy else "disabled",
+                                         **self._stream_report()},
+                              severity="notice" if healthy else "warning",
+                              text="telemetry healthy" if healthy else "telemetry lost: no release")
+                healthy_before = healthy
+            if watchdog is not None and now - last_dog >= watchdog / 2:
+                self.notifier.watchdog()
+                last_dog = now
+            if now - last_status >= 1.0:
+                last_status = now
+                self._publish_status(healthy)
+
+    def _advance(self) -> None:
+        """The state machine's transitions that time and telemetry make (not the handover)."""
+        v, s = self.vehicle, self.config.airframe.safety
+        if self.state in ("detected", "holding", "releasing"):
+            return  # the actions task owns these
+        if not self.link.connected or v.heartbeat is None:
+            if self.state != "released":
+                self._set_state("waiting_for_autopilot", "no autopilot" if v.heartbeat is None
+                                else "link lost")
+            return
+        if self.state == "released":
+            return  # until an enable command brings a new payload
+        reboots = self.path.pipeline.aligner.stats.reboots
+        if reboots != self._reboots:
+            self._reboots = reboots
+            v.history.clear()
+            v.settled_since_us = None
+            self.emit("autopilot", {"what": "reboot", "reboots": reboots}, severity="warning",
+                      text="autopilot rebooted")
+            if self.state == "ready":
+                self._set_state("hover_settling", "autopilot rebooted")
+        if not self._telemetry_healthy():
+            if self.state == "ready":
+                self._set_state("hover_settling", "telemetry stale")
+            return
+        if self.state == "ready" and not self.path.hovering:
+            self._set_state("hover_settling", "hover references lost")
+        airborne = v.armed and v.height_m >= s.min_height_m
+        if not airborne:
+            self._set_state("on_ground", "disarmed" if not v.armed else
+                            f"below {s.min_height_m:g} m")
+            return
+        if self.state in ("waiting_for_autopilot", "on_ground"):
+            self._set_state("airborne", f"armed, {v.height_m:.2f} m")
+        settled = bool(v.history) and v.history[-1][1]
+        if self.state == "airborne":
+            self._set_state("hover_settling", "airborne")
+        if self.state == "hover_settling" and settled and self.path.hovering:
+            self._set_state("ready", "hovering, payload held" + ("" if self.enabled else
+                                                                 ", detection disabled"))
+
+    def _stream_report(self) -> dict[str, Any]:
+        now = asyncio.get_running_loop().time()
+        def age(h: StreamHealth) -> float | None:
+            return None if h.last_mono is None else round(now - h.last_mono, 3)
+
+        return {"streams": {h.request.name: {"rate_hz": round(h.rate_hz, 1), "age_s": age(h),
+                                              "missing": h.missing}
+                            for h in self.link.streams.values()}}
+
+    def _publish_status(self, healthy: bool) -> None:
+        reasons = ([] if healthy else ["telemetry: " + ", ".join(self.gate()[:3])]) + (
+            [] if self.log.healthy else [f"event log: {self.log.last_error}"])
+        status = {**self._state_record(), "healthy": healthy and self.log.healthy,
+                  "reason": "; ".join(reasons) or None,
+                  "telemetry_healthy": healthy, "event_log_healthy": self.log.healthy,
+                  "event_log_error": self.log.last_error, "events_dropped": self.events_dropped,
+                  "link_dropped": self.link.dropped, "ignored_senders": self.link.ignored,
+                  "p": {k: _round(p) for k, p in self.path.last_p.items()},
+                  "detections": len(self.findings), **self._stream_report()}
+        if self.mqtt is not None:
+            self.mqtt.publish_health(status)
+        if self.config.status_file is not None:
+            with contextlib.suppress(OSError):
+                write_status(self.config.status_file, status)
+
+    # -- notices and commands -----------------------------------------------------------------
+
+    async def _notices_task(self) -> None:
+        while True:
+            n: LinkNotice = await self.link.notices.get()
+            severity = {"lost": "warning", "stream_missing": "warning", "transport_closed": "warning",
+                        "other_sender": "notice", "stream_unavailable": "notice"}.get(n.kind, "info")
+            text = {"lost": "link lost", "restored": "link restored",
+                    "stream_missing": f"stream {n.detail.get('stream')} missing"}.get(n.kind)
+            self.emit("link", {"notice": n.kind, **n.detail}, severity=severity, text=text)
+
+    async def _commands_task(self) -> None:
+        assert self.mqtt is not None
+        while True:
+            word = await self.mqtt.commands.get()
+            self.set_enabled(word == "enable", "mqtt")
+
+    def set_enabled(self, enabled: bool, source: str) -> None:
+        """Enable or disable detection; enabling after a release re-grabs a new payload."""
+        self.emit("command", {"command": "enable" if enabled else "disable", "source": source},
+                  severity="notice", text="detection " + ("enabled" if enabled else "disabled"))
+        self.enabled = enabled
+        if enabled and self.state == "released":
+            self._regrab.set()
+        if self.mqtt is not None:
+            self.mqtt.publish_state(self._state_record())
+
+    # -- the handover ---------------------------------------------------------------------------
+
+    async def _actions_task(self) -> None:
+        while True:
+            finding = await self._handover.get()
+            try:
+                await self._handover_one(finding)
+            finally:
+                if self.state in ("detected", "holding", "releasing"):
+                    self._set_state("hover_settling", "handover ended")
+
+    async def _command(self, what: str, command: int, params: Sequence[float]) -> CommandOutcome:
+        if self.config.dry_run:
+            self.emit("command", {"what": what, "command": command, "params": list(params),
+                                  "dry_run": True}, text=f"dry run: would {what}")
+            return CommandOutcome(command, CommandResult.ACCEPTED, 0, 0.0)
+        self.emit("command", {"what": what, "command": command, "params": _json_params(params)})
+        out = await self.link.command(command, params)
+        self.last_outcomes.append((what, out))
+        self.emit("ack", {"what": what, **out.describe()},
+                  severity="info" if out.ok else "error",
+                  text=f"{what}: {out.result.value}" if not out.ok or what.startswith("release") else None)
+        return out
+
+    async def _handover_one(self, f: Finding) -> None:
+        failed = self.gate(f)
+        if failed:
+            self.emit("gate", {"passed": False, "failed": failed, "isp": f.isp},
+                      severity="warning", time_boot_ms=f.time_boot_ms,
+                      text=("no release: " + failed[0])[:45])
+            self._set_state("ready" if self.enabled else "hover_settling", "gate refused")
+            return
+        self.emit("gate", {"passed": True, "isp": f.isp}, time_boot_ms=f.time_boot_ms)
+        v = self.vehicle
+        mode_before = v.mode
+        _, at = self._hovering_at(f.onset_us)
+        self._set_state("holding", f"at the onset position {_xyz(at)}")
+        if not (await self._hold(at)).ok:
+            self.emit("error", {"what": "hold not acknowledged: release aborted, payload still held"},
+                      severity="critical", text="hold failed: no release")
+            return
+        self._set_state("releasing", self.config.airframe.release.method)
+        released = None
+        for attempt in range(1, self.config.release_attempts + 1):
+            out = await self._release(open_=True)
+            if out.ok:
+                released = out
+                break
+            self.emit("error", {"what": "release failed", "attempt": attempt, **out.describe()},
+                      severity="critical", text=f"RELEASE FAILED ({out.result.value}) try {attempt}")
+        if released is None:
+            self._set_state("ready" if self.enabled else "hover_settling", "release failed: payload held")
+            await self._restore(mode_before)
+            return
+        self._set_state("released", f"{self.config.airframe.release.method} acknowledged")
+        latency = asyncio.get_running_loop().time() - self._found_mono
+        self.emit("released", {"isp": f.isp, "detection_to_ack_ms": round(latency * 1e3, 1),
+                               "onset_ms": int(f.onset_us // 1000)},
+                  time_boot_ms=self._now_boot_ms(), severity="notice", text="payload released")
+        await asyncio.sleep(self.config.airframe.hold.time_s)
+        await self._restore(mode_before)
+        self.handovers += 1
+        await self._regrab.wait()
+        self._regrab.clear()
+        out = await self._release(open_=False)
+        self.path.relatch()
+        self._set_state("hover_settling", "re-grabbed a payload" if out.ok else
+                        f"re-grab {out.result.value}")
+
+    async def _hold(self, at: LocalPositionNed | None) -> CommandOutcome:
+        air, flavour = self.config.airframe, self.vehicle.flavour or "px4"
+        method = air.hold.method
+        if method == "reposition" and flavour == "px4":
+            nan = math.nan
+            return await self._command("hold (DO_REPOSITION)", MAV_CMD_DO_REPOSITION,
+                                       (-1.0, 1.0, 0.0, nan, nan, nan, nan))
+        mode = _hold_mode(flavour, method)
+        if self.vehicle.mode == mode and method != "guided":
+            self.emit("command", {"what": f"hold: already in {mode}"})
+            return CommandOutcome(MAV_CMD_DO_SET_MODE, CommandResult.ACCEPTED, 0, 0.0)
+        out = await self._command(f"hold (mode {mode})", MAV_CMD_DO_SET_MODE,
+                                  vehicle.set_mode_params(flavour, mode))
+        if out.ok and method == "guided" and at is not None and not self.config.dry_run:
+            tgt = self.link.target or (1, 1)
+            await self.link.send(SetPositionTargetLocalNed(
+                at.time_boot_ms, tgt[0], tgt[1], MAV_FRAME_LOCAL_NED, _POSITION_ONLY, at.x, at.y, at.z))
+            self.emit("command", {"what": "position target", "x": _round(at.x), "y": _round(at.y),
+                                  "z": _round(at.z)})
+        return out
+
+    async def _release(self, *, open_: bool) -> CommandOutcome:
+        r = self.config.airframe.release
+        word = "release" if open_ else "grab"
+        if r.method == "gripper":
+            return await self._command(f"{word} (DO_GRIPPER)", MAV_CMD_DO_GRIPPER,
+                                       (float(r.gripper_instance), 0.0 if open_ else 1.0))
+        pwm = r.pwm_open if open_ else r.pwm_closed
+        return await self._command(f"{word} (DO_SET_SERVO {r.servo} {pwm})", MAV_CMD_DO_SET_SERVO,
+                                   (float(r.servo), float(pwm)))
+
+    async def _restore(self, mode_before: str) -> None:
+        flavour = self.vehicle.flavour
+        if flavour is None or self.vehicle.mode == mode_before or mode_before.startswith("UNKNOWN"):
+            return
+        await self._command(f"give control back (mode {mode_before})", MAV_CMD_DO_SET_MODE,
+                            vehicle.set_mode_params(flavour, mode_before))
+
+
+def _echo(record: dict[str, Any], ev: Event, how: str) -> str:
+    if how == "json":
+        return json.dumps(record, default=str)
+    d = dict(ev.detail)
+    text = d.pop("text", None)
+    t = "" if ev.time_boot_ms is None else f" t={ev.time_boot_ms / 1000:.3f}s"
+    body = text if isinstance(text, str) else ", ".join(f"{k}={v}" for k, v in d.items())
+    return f"[{ev.severity:>8}] {ev.kind:<10}{t} {body}"
+
+
+def _hold_mode(flavour: vehicle.Flavour, method: str) -> str:
+    if flavour == "px4":
+        return "AUTO.LOITER"
+    return {"guided": "GUIDED", "brake": "BRAKE"}.get(method, "LOITER")
+
+
+def _tilt_deg(a: Attitude) -> float:
+    c = math.cos(a.roll) * math.cos(a.pitch)
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def _msg_id(m: object) -> int | None:
+    from companion.link import _MSG_IDS
+
+    return _MSG_IDS.get(type(m))
+
+
+def _round(x: float, nd: int = 3) -> float | None:
+    return round(x, nd) if isinstance(x, float | int) and math.isfinite(x) else None
+
+
+def _xyz(p: LocalPositionNed | None) -> str:
+    return "unknown" if p is None else f"({p.x:.2f}, {p.y:.2f}, {p.z:.2f})"
+
+
+def _json_params(params: Sequence[float]) -> list[float | None]:
+    return [float(x) if math.isfinite(x) else None for x in params]
+
+
+async def run_until_signal(service: Service) -> int:
+    """Run ``service`` until SIGINT or SIGTERM; 0 on a clean stop."""
+    loop = asyncio.get_running_loop()
+    task = asyncio.create_task(service.run(), name="service")
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, task.cancel)
+    try:
+        await task
+    except asyncio.CancelledError:
+        return 0
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+    return 0
