@@ -20,9 +20,12 @@ torn: on open, whatever follows the last complete JSON line is moved to ``events
 (raw bytes, one fragment per line) and a ``"log"`` event reports it, so every line of every
 ``events*.jsonl`` file parses.
 
-The log's own events have ``kind == "log"``: ``detail.problem`` is ``"torn_tail"`` (found at
-open) or ``"recovered"`` (written first after a run of failed writes, with their count and the
-last error), so a reader of the log sees where events are missing and why.
+The log's own events have ``kind == "log"`` and severity ``"warning"``; ``detail.problem`` is
+``"torn_tail"`` (found on opening: ``torn_bytes``, ``torn_file``), ``"recovered"`` (written first
+after a run of failed writes: ``failed_writes``, ``last_error``, ``file_replaced``) or
+``"file_replaced"`` (``events.jsonl`` was deleted or replaced under the open log, which starts it
+again). With the gaps in ``seq`` (a record handed out but not written keeps its number), a reader
+of the log sees where events are missing and why.
 """
 
 from __future__ import annotations
@@ -58,6 +61,7 @@ TORN = "events.jsonl.torn"
 _BACKUP = re.compile(r"events\.(\d+)\.jsonl")
 _TAIL_WINDOW = 1 << 20  # bytes read from the end of a file to find its last complete line
 _PROBE_BYTES = 4096
+_MAX_TORN = 256 * 1024  # more than this after the last record: not our file, left alone
 
 
 @dataclass(frozen=True, slots=True)
@@ -217,7 +221,7 @@ class EventLog:
 
     While running, :meth:`write` never raises for an ``OSError`` (disk full, folder removed or
     replaced, permissions): it returns the record anyway, sets ``healthy`` to False, counts
-    ``failures`` (records that did not reach the disk, the log's own included), keeps ``last_error`` (the last
+    ``failures`` (events whose record did not reach the disk), keeps ``last_error`` (the last
     problem seen; it stays after recovery) and tries again, reopening the file (and recreating
     the folder), on the next write. ``rotation_failures`` counts rotations that failed; the log
     then keeps growing the current file.
@@ -247,6 +251,7 @@ class EventLog:
         self.torn_bytes = 0
         """Bytes moved out of ``events.jsonl`` into ``events.jsonl.torn`` since construction."""
         self._pending_torn = 0
+        self._replaced = False
         self._fd: int | None = None
         self._ino: tuple[int, int] | None = None
         self._size = 0
@@ -275,7 +280,12 @@ class EventLog:
         """
         if self._closed:
             raise RuntimeError(f"event log {self.path} is closed")
-        if self._failed_since_ok or self._pending_torn:
+        try:
+            self._ensure_open()
+        except OSError as exc:
+            self._failed(exc)
+            return self._record(event)
+        if self._failed_since_ok or self._pending_torn or self._replaced:
             self._report_problems()
         record = self._record(event)
         self._append(record)
@@ -312,30 +322,31 @@ class EventLog:
     def _report_problems(self) -> None:
         """Write the log's own records for a torn tail found and for writes lost since the last
         good one, once the file can be written again."""
-        try:
-            self._ensure_open()
-        except OSError:
-            return  # the event's own write fails and is counted
         if self._pending_torn:
             detail = {
                 "problem": "torn_tail",
                 "torn_bytes": self._pending_torn,
                 "torn_file": str(self.torn_path),
             }
-            if not self._append(self._record(Event("log", detail, severity="warning"))):
+            if not self._append(self._record(Event("log", detail, severity="warning")), counted=False):
                 return
             self._pending_torn = 0
-        if self._failed_since_ok:
-            detail = {
-                "problem": "recovered",
-                "failed_writes": self._failed_since_ok,
-                "last_error": self.last_error,
-            }
-            if self._append(self._record(Event("log", detail, severity="warning"))):
+        if self._failed_since_ok or self._replaced:
+            detail = {"problem": "file_replaced"}
+            if self._failed_since_ok:
+                detail = {
+                    "problem": "recovered",
+                    "failed_writes": self._failed_since_ok,
+                    "last_error": self.last_error,
+                    "file_replaced": self._replaced,
+                }
+            if self._append(self._record(Event("log", detail, severity="warning")), counted=False):
                 self._failed_since_ok = 0
+                self._replaced = False
 
-    def _append(self, record: dict[str, Any]) -> bool:
-        """Write one record; on OSError count the failure and return False."""
+    def _append(self, record: dict[str, Any], *, counted: bool = True) -> bool:
+        """Write one record; on OSError return False (and count it, if ``counted``: the log's
+        own records are not)."""
         line = (to_json(record) + "\n").encode()
         try:
             self._ensure_open()
@@ -345,19 +356,20 @@ class EventLog:
             _write_all(self._fd, line)
             os.fsync(self._fd)
         except OSError as exc:
-            self._failed(exc)
+            self._failed(exc, counted=counted)
             return False
         self._size += len(line)
         self.healthy = True
         return True
 
-    def _failed(self, exc: OSError) -> None:
-        self.healthy = False
-        self.failures += 1
-        self._failed_since_ok += 1
+    def _failed(self, exc: OSError, *, counted: bool = True) -> None:
         self.last_error = _describe(exc) if exc.filename is not None else f"{self.path}: {_describe(exc)}"
-        if self._failed_since_ok == 1:
+        if self.healthy:
             log.error("event log: cannot write: %s", self.last_error)
+        self.healthy = False
+        if counted:
+            self.failures += 1
+            self._failed_since_ok += 1
         if self._fd is not None:
             # take back a partly written line, so that no later line starts in its middle
             with contextlib.suppress(OSError):
@@ -380,6 +392,8 @@ class EventLog:
                 st = None
             if st is not None and (st.st_dev, st.st_ino) == self._ino:
                 return
+            self._replaced = True
+            log.warning("event log: %s was removed or replaced while open; starting it again", self.path)
             self._drop_fd()
         self._open()
 
@@ -395,6 +409,12 @@ class EventLog:
             size = st.st_size
             good, _ = _last_record(fd, size) if size else (0, None)
             torn = size - good
+            if torn > _MAX_TORN:
+                raise OSError(
+                    errno.EINVAL,
+                    f"not an event log: its last {torn} bytes hold no complete record",
+                    str(self.path),
+                )
             if torn:
                 fragment = os.pread(fd, torn, good)
                 self._save_torn(fragment)

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import aiomqtt
 import pytest
 
 __all__ = [
@@ -203,10 +204,8 @@ class Broker:
                 process.kill()
                 process.wait(timeout=5)
 
-    def client(self, **options: Any) -> Any:
+    def client(self, **options: Any) -> aiomqtt.Client:
         """An ``aiomqtt.Client`` for this broker, with its credentials and CA (call inside a loop)."""
-        import aiomqtt
-
         settings: dict[str, Any] = {"username": self.username, "password": self.password}
         if self.tls:
             settings["tls_params"] = aiomqtt.TLSParameters(

@@ -56,7 +56,7 @@ def test_each_record_is_one_json_line_on_disk_when_write_returns(
         synced.append(fd)
         real_fsync(fd)
 
-    monkeypatch.setattr(events_module.os, "fsync", fsync)
+    monkeypatch.setattr(os, "fsync", fsync)
     log = EventLog(tmp_path / "log", vehicle="f550")
     path = tmp_path / "log" / "events.jsonl"
     for i in range(3):
@@ -227,7 +227,29 @@ def test_folder_replaced_while_running_does_not_raise_and_recovers(tmp_path: Pat
     records = read_events(folder)
     assert [(r["kind"], r["seq"]) for r in records] == [("log", 5), ("tick", 6)]
     assert records[0]["detail"]["problem"] == "recovered" and records[0]["detail"]["failed_writes"] == 3
+    assert records[0]["detail"]["file_replaced"] is True
     log.close()
+
+
+def test_a_log_file_deleted_while_running_is_started_again_and_the_gap_explained(tmp_path: Path) -> None:
+    log = EventLog(tmp_path, vehicle="v")
+    log.write(Event("started", {}))
+    (tmp_path / "events.jsonl").unlink()  # an over-eager clean-up script
+    log.write(Event("tick", {}))
+    assert log.healthy and log.failures == 0
+    assert [(r["kind"], r["seq"], r["detail"].get("problem")) for r in read_events(tmp_path)] == [
+        ("log", 2, "file_replaced"),
+        ("tick", 3, None),
+    ]
+    log.close()
+
+
+def test_a_file_that_is_not_an_event_log_is_left_alone(tmp_path: Path) -> None:
+    garbage = b"x" * 300_000
+    (tmp_path / "events.jsonl").write_bytes(garbage)
+    with pytest.raises(ConfigError, match="not an event log"):
+        EventLog(tmp_path, vehicle="v")
+    assert (tmp_path / "events.jsonl").read_bytes() == garbage
 
 
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="no /dev/full to play a full disk")
@@ -244,7 +266,10 @@ def test_a_full_disk_while_running_does_not_raise_and_recovers(tmp_path: Path) -
     (tmp_path / "events.jsonl").write_bytes(kept)
     log.write(Event("tick", {"i": 2}))
     assert log.healthy
-    assert [(r["kind"], r["seq"]) for r in read_events(tmp_path)] == [("started", 1), ("log", 3), ("tick", 4)]
+    records = read_events(tmp_path)
+    # seq 2 (the log's note that the file was replaced) and 3 (the tick) never reached the disk
+    assert [(r["kind"], r["seq"]) for r in records] == [("started", 1), ("log", 4), ("tick", 5)]
+    assert records[1]["detail"]["failed_writes"] == 1 and records[1]["detail"]["file_replaced"] is True
     log.close()
 
 
@@ -328,7 +353,7 @@ def test_a_bad_mqtt_setting_is_a_config_error_saying_what_is_wrong(
 ) -> None:
     options = {"vehicle": "f550", **options}
     vehicle = options.pop("vehicle")
-    with pytest.raises(ConfigError, match=None) as caught:
+    with pytest.raises(ConfigError) as caught:
         MqttConfig.from_url(url, vehicle=vehicle, **options)
     assert expected in str(caught.value)
 
@@ -394,7 +419,7 @@ class Inbox:
             self.messages.append(message)
 
     def on(self, name: str) -> list[Any]:
-        return [json.loads(m.payload) for m in self.messages if str(m.topic).endswith("/" + name)]  # type: ignore[arg-type]
+        return [json.loads(m.payload) for m in self.messages if str(m.topic).endswith("/" + name)]
 
     async def wait(self, name: str, count: int, timeout_s: float = 10.0) -> list[Any]:
         await until(lambda: len(self.on(name)) >= count, f"{count} messages on {name}", timeout_s)
@@ -540,7 +565,7 @@ def test_tls_with_a_client_certificate(tmp_path: Path) -> None:
     with broker_running(tmp_path / "mtls", client_certs=True) as broker:
 
         async def scenario() -> None:
-            options = {
+            options: dict[str, Any] = {
                 "ca_file": broker.ca_file,
                 "cert_file": broker.client_cert,
                 "key_file": broker.client_key,

@@ -363,3 +363,37 @@ def test_a_forged_frame_with_a_future_timestamp_does_not_lock_the_autopilot_out(
     assert parser.feed(forger.encode(HB)) == []
     real = Encoder(1, 1, signing_key=KEY)
     assert [rx.message for rx in parser.feed(real.encode(HB))] == [HB]
+
+
+def test_over_a_serial_port() -> None:
+    import os
+    import tty
+
+    async def main() -> None:
+        master, slave = os.openpty()  # a pty stands in for the flight controller's TELEM port
+        tty.setraw(master)
+        enc, parser = Encoder(1, 1), Parser()
+        cfg = LinkConfig(f"serial:{os.ttyname(slave)}:921600", **FAST)  # type: ignore[arg-type]
+        loop = asyncio.get_running_loop()
+        got: list[Received] = []
+
+        def readable() -> None:
+            for rx in parser.feed(os.read(master, 4096)):
+                got.append(rx)
+                if isinstance(rx.message, CommandLong):
+                    os.write(master, enc.encode(CommandAck(rx.message.command, MAV_RESULT_ACCEPTED, 0, 0,
+                                                           rx.system_id, rx.component_id)))
+
+        loop.add_reader(master, readable)
+        try:
+            async with Link(cfg) as link:
+                os.write(master, enc.encode(HB))
+                await _until(lambda: link.connected)
+                assert (await link.command(MAV_CMD_DO_GRIPPER, (1, 0))).ok
+                await _until(lambda: any(isinstance(r.message, Heartbeat) for r in got))
+        finally:
+            loop.remove_reader(master)
+            os.close(master)
+            os.close(slave)
+
+    asyncio.run(main())

@@ -129,6 +129,10 @@ def test_px4_pull_holds_in_loiter_then_opens_the_gripper_within_1_5_s(tmp_path: 
     assert f.states()[-4:] == ["detected", "holding", "releasing", "released"]
     acks = {e["detail"]["what"]: e["detail"]["result"] for e in f.kinds("ack")}
     assert acks["release (DO_GRIPPER)"] == "accepted" and acks["hold (mode AUTO.LOITER)"] == "accepted"
+    # the ground station is told, through the autopilot
+    texts = [t.text for _, t in f.fake.statustexts]
+    assert any("SDP detected" in t for t in texts) and any("payload released" in t for t in texts)
+    assert all(t.startswith("HC ") and len(t) <= 50 for t in texts)
 
 
 def test_ardupilot_pull_holds_in_guided_at_the_onset_position_then_moves_the_servo(tmp_path: Path) -> None:
@@ -144,6 +148,16 @@ def test_ardupilot_pull_holds_in_guided_at_the_onset_position_then_moves_the_ser
     assert -targets[0].z > HEXA.safety.min_height_m  # held where it hovered, not at the ground
     ack_t = f.final_acks(MAV_CMD_DO_SET_SERVO)[0][0]
     assert ack_t - f.pull_start_monotonic() <= PULL_TO_RELEASE_S
+
+
+def test_px4_hold_by_reposition(tmp_path: Path) -> None:
+    reposition = replace(BASE, hold=replace(BASE.hold, method="reposition"))
+    f = run(fly(tmp_path, reposition, "sdp", 1, stop_when=lambda fake, s: fake.gripper == "open"))
+    from companion.messages import MAV_CMD_DO_REPOSITION
+
+    hold = f.commands(MAV_CMD_DO_REPOSITION)
+    assert hold and hold[0][1].params[1] == 1.0  # MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
+    assert f.fake.gripper == "open" and released(f)
 
 
 # -- what must release nothing -----------------------------------------------------------------------
@@ -313,3 +327,37 @@ def test_events_and_the_retained_state_reach_an_mqtt_subscriber(tmp_path: Path, 
     assert set(seqs) <= logged  # what MQTT says was logged first
     assert retained["state"] == "released"
     assert any(g["topic"] == "handover/qdrone-base/health" for g in got)
+
+
+def test_require_enable_then_enable_and_regrab_over_the_mqtt_command_topic(
+        tmp_path: Path, mosquitto: Any) -> None:
+    import aiomqtt
+
+    from companion.mqtt import MqttConfig
+
+    async def operator(fake: FakeAutopilot, svc: Service) -> None:
+        async with aiomqtt.Client(mosquitto.host, mosquitto.port) as client:
+            async def say(word: str) -> None:
+                await client.publish("handover/qdrone-base/command", word, qos=1)
+
+            while not svc.findings:  # the first pull: detection disabled, nothing happens
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(0.5)
+            await say("enable")
+            while svc.handovers == 0:  # the second pull is released, control given back
+                await asyncio.sleep(0.05)
+            await say("enable")  # a new payload is in the gripper: grab it, start again
+
+    mqtt = MqttConfig(host=mosquitto.host, port=mosquitto.port, vehicle="qdrone-base", commands=True)
+    f = run(fly(tmp_path, BASE, "sdp", 0, duration_s=22.0, during=operator,
+                serve={"count": 2}, service={"mqtt": mqtt, "require_enable": True},
+                stop_when=lambda fake, s: s.handovers == 1 and s.state == "ready"))
+    gates = f.kinds("gate")
+    assert gates[0]["detail"]["passed"] is False and "detection disabled" in gates[0]["detail"]["failed"]
+    assert gates[1]["detail"]["passed"] is True
+    grips = [c.params[1] for _, c in f.commands(MAV_CMD_DO_GRIPPER)]
+    assert grips == [0.0, 1.0]  # released once, then grabbed the new payload
+    assert f.fake.gripper == "closed"
+    assert f.states()[-3:] == ["released", "hover_settling", "ready"]
+    commands = [e["detail"]["command"] for e in f.kinds("command") if e["detail"].get("source") == "mqtt"]
+    assert commands == ["enable", "enable"]

@@ -134,6 +134,7 @@ from companion.messages import (
     Received,
     ServoOutputRaw,
     SetPositionTargetLocalNed,
+    StatusText,
 )
 from companion.profile import Profile
 from companion.sim.dynamics import VehicleConfig
@@ -425,6 +426,8 @@ class FakeAutopilot:
         """Every COMMAND_LONG received, with ``time.monotonic()`` at receipt."""
         self.acks_sent: deque[tuple[float, CommandAck]] = deque(maxlen=_HISTORY)
         self.position_targets: deque[tuple[float, SetPositionTargetLocalNed]] = deque(maxlen=_HISTORY)
+        self.statustexts: deque[tuple[float, StatusText]] = deque(maxlen=_HISTORY)
+        """STATUSTEXT received (what a ground station would be shown)."""
         self.scripts: list[Script] = []
         """Every flight of the scenario so far (several with ``loop``)."""
         self.fault_stats = FaultStats()
@@ -767,6 +770,10 @@ class FakeAutopilot:
             self._on_command(rx, msg)
         elif isinstance(msg, SetPositionTargetLocalNed):
             self._on_setpoint(msg)
+        elif isinstance(msg, StatusText):
+            # an autopilot forwards a companion's STATUSTEXT to the ground station
+            self.statustexts.append((time.monotonic(), msg))
+            self._record("event", f"STATUSTEXT from {rx.system_id}/{rx.component_id}: {msg.text}")
 
     def _on_command(self, rx: Received, cmd: CommandLong) -> None:
         now = time.monotonic()
