@@ -37,6 +37,7 @@ import json
 import math
 import os
 import signal
+import threading
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -196,6 +197,8 @@ class Service:
         self._found_mono = math.nan
         self._reboots = 0
         self.handovers = 0  # completed: released and control given back
+        self._hold_mode: str | None = None
+        self._log_lock = threading.Lock()  # the events thread and the shutdown path both write
         self.started = asyncio.Event()
         self.flavour_mismatch: str | None = None
         self.last_outcomes: list[tuple[str, CommandOutcome]] = []
@@ -239,8 +242,9 @@ class Service:
         finally:
             self.notifier.stopping()
             self._drain_events_sync()
-            self.log.write(Event("stopped", {"state": self.state}, severity="notice"))
-            self.log.close()
+            self._write(Event("stopped", {"state": self.state}, severity="notice"))
+            with self._log_lock:
+                self.log.close()
 
     # -- events -----------------------------------------------------------------------------
 
@@ -257,7 +261,7 @@ class Service:
     async def _events_task(self) -> None:
         while True:
             ev = await self._events.get()
-            record = await asyncio.to_thread(self.log.write, ev)
+            record = await asyncio.to_thread(self._write, ev)
             if self.config.echo and (self.config.echo_kinds is None or ev.kind in self.config.echo_kinds):
                 print(_echo(record, ev, self.config.echo), flush=True)
             if self.mqtt is not None:
@@ -267,9 +271,13 @@ class Service:
                 await self.link.send(StatusText(_SEVERITIES.get(ev.severity, MAV_SEVERITY_INFO),
                                                 ("HC " + text)[:STATUSTEXT_MAX]))
 
+    def _write(self, ev: Event) -> dict[str, Any]:
+        with self._log_lock:
+            return self.log.write(ev)
+
     def _drain_events_sync(self) -> None:
         while not self._events.empty():
-            self.log.write(self._events.get_nowait())
+            self._write(self._events.get_nowait())
 
     # -- state ------------------------------------------------------------------------------
 
@@ -617,10 +625,12 @@ class Service:
         air, flavour = self.config.airframe, self.vehicle.flavour or "px4"
         method = air.hold.method
         if method == "reposition" and flavour == "px4":
+            self._hold_mode = "AUTO.LOITER"  # PX4 switches to it for a reposition
             nan = math.nan
             return await self._command("hold (DO_REPOSITION)", MAV_CMD_DO_REPOSITION,
                                        (-1.0, 1.0, 0.0, nan, nan, nan, nan))
         mode = _hold_mode(flavour, method)
+        self._hold_mode = mode
         if self.vehicle.mode == mode and method != "guided":
             self.emit("command", {"what": f"hold: already in {mode}"})
             return CommandOutcome(MAV_CMD_DO_SET_MODE, CommandResult.ACCEPTED, 0, 0.0)
@@ -645,8 +655,14 @@ class Service:
                                    (float(r.servo), float(pwm)))
 
     async def _restore(self, mode_before: str) -> None:
+        """Give the autopilot back the mode it had before the hold, unless someone (the pilot,
+        the ground station, a failsafe) has changed the mode since: theirs wins."""
         flavour = self.vehicle.flavour
         if flavour is None or self.vehicle.mode == mode_before or mode_before.startswith("UNKNOWN"):
+            return
+        if self._hold_mode is not None and self.vehicle.mode != self._hold_mode:
+            self.emit("command", {"what": f"mode is {self.vehicle.mode}, changed by someone else during "
+                                          f"the hold: {mode_before} not restored"}, severity="notice")
             return
         await self._command(f"give control back (mode {mode_before})", MAV_CMD_DO_SET_MODE,
                             vehicle.set_mode_params(flavour, mode_before))

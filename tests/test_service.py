@@ -150,6 +150,23 @@ def test_ardupilot_pull_holds_in_guided_at_the_onset_position_then_moves_the_ser
     assert ack_t - f.pull_start_monotonic() <= PULL_TO_RELEASE_S
 
 
+def test_control_goes_back_after_the_hold_unless_the_pilot_took_it_meanwhile(tmp_path: Path) -> None:
+    async def pilot(fake: FakeAutopilot, svc: Service) -> None:
+        while fake.gripper != "open":
+            await asyncio.sleep(0.05)
+        fake.mode = "AUTO.RTL"  # the pilot (or a failsafe) changes mode during the hold
+
+    f = run(fly(tmp_path, BASE, "sdp", 1, during=pilot, stop_when=lambda fake, s: s.handovers == 1))
+    modes = [c.params[1:3] for _, c in f.commands(MAV_CMD_DO_SET_MODE)]
+    assert modes == [(4.0, 3.0)]  # the hold (AUTO.LOITER), and no POSCTL over the pilot's RTL
+    assert f.fake.mode == "AUTO.RTL"
+    assert any("not restored" in e["detail"]["what"] for e in f.kinds("command"))
+    # and without the pilot, POSCTL comes back after the hold (the first PX4 test's flight)
+    g = run(fly(tmp_path, BASE, "sdp", 1, stop_when=lambda fake, s: s.handovers == 1))
+    assert [c.params[1:3] for _, c in g.commands(MAV_CMD_DO_SET_MODE)] == [(4.0, 3.0), (3.0, 0.0)]
+    assert g.fake.mode == "POSCTL"
+
+
 def test_px4_hold_by_reposition(tmp_path: Path) -> None:
     reposition = replace(BASE, hold=replace(BASE.hold, method="reposition"))
     f = run(fly(tmp_path, reposition, "sdp", 1, stop_when=lambda fake, s: fake.gripper == "open"))
