@@ -89,6 +89,7 @@ __all__ = [
     "encode",
     "frame_length",
     "load_signing_key",
+    "msg_id_of",
 ]
 
 # ---------------------------------------------------------------------------------------------
@@ -1025,6 +1026,11 @@ class Link:
                         self.streams[s.msg_id].requests >= 3:
                     continue  # an optional stream the autopilot does not have: stop asking
                 await self.request_stream(s)
+
+
+def msg_id_of(message: Message) -> int | None:
+    """The MAVLink message id of one of the streamed telemetry messages (None for others)."""
+    return _MSG_IDS.get(type(message))
 
 
 _MSG_IDS: dict[type, int] = {

@@ -11,8 +11,11 @@ gates stacked in torch's order input, forget, cell, output. Per step, with x the
 
 :meth:`StreamingLstm.run` takes a chunk of samples and does the non-recurrent work (the input
 projections of each layer, the dense layers) as one matrix product per chunk; only
-``W_hh h`` is step by step. Its output is the same as stepping one sample at a time. Pure: no
-torch, no I/O.
+``W_hh h`` is step by step. Its output is the same as stepping one sample at a time. The rows
+of the σ gates (i, f, o) are stored halved, so that one ``tanh`` over z gives every gate
+(σ(z) = (1 + tanh(z/2)) / 2; halving is exact in floating point), and each step works in
+preallocated buffers: a step is one matrix-vector product and ten array operations per layer
+(bench/pipeline.py times it). Pure: no torch, no I/O.
 """
 
 from __future__ import annotations
@@ -75,9 +78,14 @@ class StreamingLstm:
     def __init__(self, weights: NetworkWeights, dtype: type[np.floating] = np.float32) -> None:
         self.dtype = np.dtype(dtype)
         self.w = weights.astype(self.dtype)
-        # transposed copies, so that a chunk (n × in) multiplies from the left
-        self._wih_t = [np.ascontiguousarray(lw.weight_ih.T) for lw in self.w.layers]
-        self._whh_t = [np.ascontiguousarray(lw.weight_hh.T) for lw in self.w.layers]
+        # transposed copies, so that a chunk (n × in) multiplies from the left, with the rows
+        # of the σ gates halved: tanh(z) then gives tanh(z_g) and 2σ(z_ifo) − 1
+        halves = [_gate_scale(lw.hidden, self.dtype) for lw in self.w.layers]
+        self._wih_t = [np.ascontiguousarray((lw.weight_ih * s[:, None]).T)
+                       for lw, s in zip(self.w.layers, halves, strict=True)]
+        self._whh_t = [np.ascontiguousarray((lw.weight_hh * s[:, None]).T)
+                       for lw, s in zip(self.w.layers, halves, strict=True)]
+        self._bias = [lw.bias * s for lw, s in zip(self.w.layers, halves, strict=True)]
         self._dense_t = np.ascontiguousarray(self.w.dense_weight.T)
         self._out_t = np.ascontiguousarray(self.w.out_weight.T)
         self.h = [np.zeros(lw.hidden, self.dtype) for lw in self.w.layers]
@@ -102,23 +110,45 @@ class StreamingLstm:
         seq = np.asarray(x, self.dtype)
         if seq.ndim != 2 or seq.shape[1] != self.n_inputs:
             raise ValueError(f"expected samples of shape (n, {self.n_inputs}), got {seq.shape}")
-        for layer, (lw, wih_t, whh_t) in enumerate(zip(self.w.layers, self._wih_t, self._whh_t,
-                                                       strict=True)):
-            hidden = lw.hidden
-            zx = seq @ wih_t + lw.bias  # (n, 4H): the input projection of the whole chunk
-            out = np.empty((seq.shape[0], hidden), self.dtype)
-            h, c = self.h[layer], self.c[layer]
-            for k in range(seq.shape[0]):
-                z = zx[k] + h @ whh_t
-                i = _sigmoid(z[:hidden])
-                f = _sigmoid(z[hidden:2 * hidden])
-                g = np.tanh(z[2 * hidden:3 * hidden])
-                o = _sigmoid(z[3 * hidden:])
-                c = f * c + i * g
-                h = o * np.tanh(c)
-                out[k] = h
-            self.h[layer], self.c[layer] = h, c
-            seq = out
+        for layer in range(len(self.w.layers)):
+            seq = self._layer(layer, seq)
         dense = np.maximum(seq @ self._dense_t + self.w.dense_bias, 0.0)
         p: Array = _sigmoid(dense @ self._out_t + self.w.out_bias)[:, 0]
         return p
+
+    def _layer(self, layer: int, seq: Array) -> Array:
+        """One LSTM layer over a chunk (n × in) → its outputs h (n × H), the state carried."""
+        hidden = self.w.layers[layer].hidden
+        whh_t = self._whh_t[layer]
+        zx = seq @ self._wih_t[layer]  # (n, 4H): the input projection of the whole chunk
+        zx += self._bias[layer]
+        out = np.empty((seq.shape[0], hidden), self.dtype)
+        z = np.empty(4 * hidden, self.dtype)  # tanh of the pre-activations
+        a = np.empty(4 * hidden, self.dtype)  # (1 + z) / 2: the σ gates
+        ig = np.empty(hidden, self.dtype)
+        i, f, o = a[:hidden], a[hidden:2 * hidden], a[3 * hidden:]
+        g = z[2 * hidden:3 * hidden]
+        h, c = self.h[layer], self.c[layer]
+        matmul, add, multiply, tanh = np.matmul, np.add, np.multiply, np.tanh
+        for k in range(seq.shape[0]):
+            matmul(h, whh_t, out=z)
+            add(z, zx[k], out=z)
+            tanh(z, out=z)
+            multiply(z, 0.5, out=a)
+            add(a, 0.5, out=a)
+            multiply(c, f, out=c)  # c ← f c + i g
+            multiply(i, g, out=ig)
+            add(c, ig, out=c)
+            h = out[k]
+            tanh(c, out=h)  # h ← o tanh(c)
+            multiply(h, o, out=h)
+        if seq.shape[0]:
+            self.h[layer][:] = h
+        return out
+
+
+def _gate_scale(hidden: int, dtype: np.dtype[np.floating]) -> Array:
+    """½ for the rows of the σ gates (i, f, o), 1 for the cell gate g (torch's order i, f, g, o)."""
+    s = np.full(4 * hidden, 0.5, dtype)
+    s[2 * hidden:3 * hidden] = 1.0
+    return s

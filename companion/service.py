@@ -57,6 +57,7 @@ from companion.link import (
     LinkNotice,
     StreamHealth,
     StreamRequest,
+    msg_id_of,
 )
 from companion.messages import (
     MAV_CMD_DO_GRIPPER,
@@ -321,7 +322,7 @@ class Service:
             self._settle(m)
         elif isinstance(m, Attitude):
             v.attitude = m
-        msg_id = _msg_id(m)
+        msg_id = msg_id_of(m)
         if msg_id is not None:
             v.last[msg_id] = mono
 
@@ -687,12 +688,6 @@ def _hold_mode(flavour: vehicle.Flavour, method: str) -> str:
 def _tilt_deg(a: Attitude) -> float:
     c = math.cos(a.roll) * math.cos(a.pitch)
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
-
-
-def _msg_id(m: object) -> int | None:
-    from companion.link import _MSG_IDS
-
-    return _MSG_IDS.get(type(m))
 
 
 def _round(x: float, nd: int = 3) -> float | None:
