@@ -819,8 +819,15 @@ class Link:
             now = loop.time()
             if self.tap is not None:
                 self.parser.frames = self.tap
+            bound = False
             for rx in self.parser.feed(data):
-                self._received(now, rx)
+                bound |= self._received(now, rx)
+            if bound:
+                # answer the bound autopilot's address only, not whoever sent a datagram last
+                pin = getattr(self.transport, "pin", None)
+                src = getattr(self.transport, "last_from", None)
+                if pin is not None and src is not None:
+                    pin(src)
 
     async def _reopen(self, wait_s: float) -> None:
         with contextlib.suppress(TransportClosed, LinkError):
@@ -836,10 +843,11 @@ class Link:
             self._notice("transport_reopened", {"connection": self.config.connection})
             return
 
-    def _received(self, now: float, rx: Received) -> None:
+    def _received(self, now: float, rx: Received) -> bool:
+        """Handle one message; True when it came from the bound autopilot."""
         m = rx.message
         if not self._accepts(rx):
-            return
+            return False
         self.last_rx_mono = now
         if not self.connected:
             self.connected = True
@@ -854,7 +862,7 @@ class Link:
             fut = self._pending.get(m.command)
             if ours and fut is not None and not fut.done():
                 fut.set_result(m)
-            return
+            return True
         msg_id = _MSG_IDS.get(type(m))
         if msg_id is not None and msg_id in self.streams:
             h = self.streams[msg_id]
@@ -865,6 +873,7 @@ class Link:
             self._queue.get_nowait()  # the oldest goes: the consumer has fallen behind
             self.dropped += 1
         self._queue.put_nowait((now, rx))
+        return True
 
     def _accepts(self, rx: Received) -> bool:
         key = (rx.system_id, rx.component_id)

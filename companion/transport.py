@@ -27,12 +27,13 @@ import contextlib
 import os
 import socket
 from dataclasses import dataclass
-from typing import Any, Literal, Protocol
+from typing import Any, Generic, Literal, Protocol, TypeVar
 
 from companion.errors import LinkError, TransportClosed
 
 __all__ = ["Endpoint", "Transport", "open_transport", "parse_connection", "pipe"]
 
+T = TypeVar("T")
 Kind = Literal["udpin", "udpout", "tcp", "tcpin", "serial"]
 _QUEUE = 4096  # datagrams: about 4 s of every stream at 1 kHz in all
 _READ = 65536
@@ -108,16 +109,16 @@ class Transport(Protocol):
         ...
 
 
-class _Queue:
+class _Queue(Generic[T]):
     """A bounded queue of received chunks that counts what it drops; closing wakes the reader."""
 
     def __init__(self, what: str) -> None:
-        self._q: asyncio.Queue[bytes | None] = asyncio.Queue(_QUEUE)
+        self._q: asyncio.Queue[T | None] = asyncio.Queue(_QUEUE)
         self._what = what
         self.dropped = 0
         self.closed = False
 
-    def put(self, data: bytes) -> None:
+    def put(self, data: T) -> None:
         if self.closed:
             return
         try:
@@ -131,7 +132,7 @@ class _Queue:
             with contextlib.suppress(asyncio.QueueFull):
                 self._q.put_nowait(None)
 
-    async def get(self) -> bytes:
+    async def get(self) -> T:
         if self.closed and self._q.empty():
             raise TransportClosed(f"{self._what}: closed")
         item = await self._q.get()
@@ -159,9 +160,11 @@ class UdpTransport:
     def __init__(self, endpoint: Endpoint) -> None:
         self.endpoint = endpoint
         self.description = str(endpoint)
-        self._queue = _Queue(self.description)
+        self._queue: _Queue[tuple[bytes, Any]] = _Queue(self.description)
         self._transport: asyncio.DatagramTransport | None = None
         self.peer: tuple[Any, ...] | None = None
+        self.last_from: tuple[Any, ...] | None = None  # where the datagram last received came from
+        self.pinned = False
         self.send_errors = 0
         self.unsent = 0  # udpin sends before any peer was heard
 
@@ -195,12 +198,19 @@ class UdpTransport:
         return self
 
     def _received(self, data: bytes, addr: Any) -> None:
-        if self.endpoint.kind == "udpin":
+        if self.endpoint.kind == "udpin" and not self.pinned:
             self.peer = addr
-        self._queue.put(data)
+        self._queue.put((data, addr))
+
+    def pin(self, addr: tuple[Any, ...]) -> None:
+        """``udpin``: send only to ``addr`` from now on (the bound autopilot's address, which
+        the link calls this with), not to whoever sent the last datagram."""
+        if self.endpoint.kind == "udpin":
+            self.peer, self.pinned = addr, True
 
     async def recv(self) -> bytes:
-        return await self._queue.get()
+        data, self.last_from = await self._queue.get()
+        return data
 
     async def send(self, data: bytes) -> None:
         if self._transport is None or self._queue.closed:
@@ -267,7 +277,7 @@ class TcpServerTransport:
     def __init__(self, endpoint: Endpoint) -> None:
         self.endpoint = endpoint
         self.description = str(endpoint)
-        self._queue = _Queue(self.description)
+        self._queue: _Queue[bytes] = _Queue(self.description)
         self._server: asyncio.Server | None = None
         self._writer: asyncio.StreamWriter | None = None
         self.unsent = 0
@@ -337,7 +347,7 @@ class SerialTransport:
     def __init__(self, endpoint: Endpoint) -> None:
         self.endpoint = endpoint
         self.description = str(endpoint)
-        self._queue = _Queue(self.description)
+        self._queue: _Queue[bytes] = _Queue(self.description)
         self._port: Any = None
         self.dropped = 0
 
@@ -406,7 +416,7 @@ async def open_transport(connection: str | Endpoint) -> Transport:
 class _PipeEnd:
     def __init__(self, name: str) -> None:
         self.description = name
-        self._queue = _Queue(name)
+        self._queue: _Queue[bytes] = _Queue(name)
         self.other: _PipeEnd | None = None
 
     @property

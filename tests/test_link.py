@@ -397,3 +397,36 @@ def test_over_a_serial_port() -> None:
             os.close(slave)
 
     asyncio.run(main())
+
+
+def test_udpin_answers_the_bound_autopilot_not_whoever_sent_last() -> None:
+    async def main() -> None:
+        listen = await open_transport("udpin:127.0.0.1:0")
+        port = listen.local_address[1]  # type: ignore[attr-defined]
+        autopilot = await open_transport(f"udpout:127.0.0.1:{port}")
+        intruder = await open_transport(f"udpout:127.0.0.1:{port}")
+        peer, other = Peer(autopilot), Peer(intruder, system_id=9)
+        tasks = [asyncio.create_task(peer.serve()), asyncio.create_task(other.serve())]
+        cfg = LinkConfig(f"udpin:127.0.0.1:{port}", **FAST)  # type: ignore[arg-type]
+        try:
+            async with Link(cfg, listen) as link:
+                await peer.send(HB)
+                await _until(lambda: link.connected)
+                for _ in range(5):  # another vehicle talks on the same port
+                    await other.send(HB, Attitude(1, 0, 0, 0, 0, 0, 0))
+                    await asyncio.sleep(0.05)
+                n = len(peer.received)
+                out = await link.command(MAV_CMD_DO_GRIPPER, (1, 0))
+                assert out.ok  # the command went to the autopilot, and its ACK came back
+                await asyncio.sleep(0.5)
+                assert len(peer.received) > n
+                assert not any(isinstance(r.message, CommandLong) for r in other.received)
+                assert link.ignored >= 10
+        finally:
+            for t in tasks:
+                t.cancel()
+            await autopilot.close()
+            await intruder.close()
+            await listen.close()
+
+    asyncio.run(main())

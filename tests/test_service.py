@@ -378,3 +378,34 @@ def test_require_enable_then_enable_and_regrab_over_the_mqtt_command_topic(
     assert f.states()[-3:] == ["released", "hover_settling", "ready"]
     commands = [e["detail"]["command"] for e in f.kinds("command") if e["detail"].get("source") == "mqtt"]
     assert commands == ["enable", "enable"]
+
+
+def test_with_mavlink2_signing_the_pull_is_released_and_an_unsigned_intruder_is_ignored(
+        tmp_path: Path) -> None:
+    import socket
+
+    from companion.link import Encoder
+    from companion.messages import CommandLong, Heartbeat, LocalPositionNed
+
+    key = bytes(range(1, 33))
+    intruder: dict[str, int] = {}
+
+    async def intrude(fake: FakeAutopilot, svc: Service) -> None:
+        while svc.state != "ready":
+            await asyncio.sleep(0.05)
+        port = int(svc.config.connection.rsplit(":", 1)[1])
+        enc = Encoder(1, 1)  # unsigned, and claiming to be the autopilot
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for i in range(50):  # a fake heartbeat and a fake 2 m drop, as the autopilot
+                s.sendto(enc.encode(Heartbeat(2, 12, 0x81, 0, 4)), ("127.0.0.1", port))
+                s.sendto(enc.encode(LocalPositionNed(10_000 + i, 0, 0, 1.0, 0, 0, 2.0)), ("127.0.0.1", port))
+                s.sendto(enc.encode(CommandLong(1, 191, MAV_CMD_DO_GRIPPER, 0, (1, 0, 0, 0, 0, 0, 0))),
+                         ("127.0.0.1", port))
+                await asyncio.sleep(0.01)
+        intruder["unsigned"] = svc.link.parser.stats.unsigned
+
+    f = run(fly(tmp_path, BASE, "sdp", 1, during=intrude, serve={"signing_key": key},
+                service={"signing_key": key}, stop_when=lambda fake, s: fake.gripper == "open"))
+    assert intruder["unsigned"] >= 150  # every intruding packet dropped, counted
+    assert released(f) and f.fake.gripper == "open"
+    assert len(f.commands(MAV_CMD_DO_GRIPPER)) == 1  # the service's own, signed

@@ -237,6 +237,9 @@ def _register_serve(sub: argparse._SubParsersAction[Any]) -> None:
     c.add_argument("--from-retry", action="append", default=[], metavar="CMD=N",
                    help="answer CMD only from the Nth retry (confirmation >= N)")
     c.add_argument("--gripper-fails", action="store_true", help="DO_GRIPPER answers FAILED")
+    c.add_argument("--signing-key-file", metavar="FILE",
+                   help="MAVLink 2 signing key (64 hex digits or a passphrase): sign everything sent, "
+                        "drop unsigned packets")
     c.add_argument("--gripper-s", type=_number("--gripper-s", 0.0, 60.0), default=0.5, metavar="S",
                    help="PX4: seconds from DO_GRIPPER's IN_PROGRESS to its ACCEPTED (default 0.5)")
     s.set_defaults(func=_cmd_serve)
@@ -339,6 +342,14 @@ def _policies(args: argparse.Namespace) -> dict[int, Any]:
             for cmd in sorted(set(answers) | set(retries))}
 
 
+def _signing_key(path: str | None) -> bytes | None:
+    if path is None:
+        return None
+    from companion.link import load_signing_key
+
+    return load_signing_key(path)
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     from companion.profile import load_profile
     from companion.sim.faults import Faults
@@ -354,7 +365,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
                          flavour=args.flavour, mode=args.mode, takeoff_s=args.takeoff, loop=args.loop,
                          speed=args.speed, gripper_s=args.gripper_s,
                          boot_ms=args.boot_ms, system_id=args.system_id, faults=faults,
-                         policies=_policies(args), gripper_fails=args.gripper_fails)
+                         policies=_policies(args), gripper_fails=args.gripper_fails,
+                         signing_key=_signing_key(args.signing_key_file))
     try:
         return asyncio.run(_serve(config, args.connection))
     except (KeyboardInterrupt, asyncio.CancelledError):

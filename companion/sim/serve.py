@@ -282,6 +282,7 @@ class ServeConfig:
     policies: Mapping[int, CommandPolicy] = field(default_factory=dict)
     gripper_s: float = 0.5
     gripper_fails: bool = False
+    signing_key: bytes | None = field(default=None, repr=False)  # MAVLink 2 signing, both ways
 
     def __post_init__(self) -> None:
         check_options(self.scenario, self.seed, duration_s=self.duration_s, rate_hz=self.rate_hz,
@@ -313,6 +314,9 @@ class ServeConfig:
                 raise ScenarioError(f"policies: command {key!r}: expected a MAV_CMD id from 0 to 65535")
             if not isinstance(policy, CommandPolicy):
                 raise ScenarioError(f"policies[{key}]={policy!r}: expected a CommandPolicy")
+        if self.signing_key is not None and (not isinstance(self.signing_key, bytes)
+                                             or len(self.signing_key) != 32):
+            raise ScenarioError("signing_key: expected 32 bytes")
         for name in ("loop", "gripper_fails"):
             if not isinstance(getattr(self, name), bool):
                 raise ScenarioError(f"{name}={getattr(self, name)!r}: expected true or false")
@@ -440,7 +444,7 @@ class FakeAutopilot:
         """Commands, ACKs, scripted events and state changes; when full, the oldest goes."""
         self.journal_dropped = 0
 
-        self._encoder = Encoder(config.system_id, config.component_id)
+        self._encoder = Encoder(config.system_id, config.component_id, signing_key=config.signing_key)
         self._injector = FaultInjector(config.faults, self.fault_stats)
         self._out: asyncio.Queue[bytes] = asyncio.Queue(maxsize=_OUT_QUEUE)
         self._wire: asyncio.Queue[tuple[float, bytes]] = asyncio.Queue(maxsize=_WIRE_QUEUE)
@@ -500,7 +504,8 @@ class FakeAutopilot:
         dropped. The scripted flight goes on. ``silence_s``: also cut the link that long."""
         self._generation += 1
         self._boot_shift_us = -self._script_us() if self._mono0 is not None else 0
-        self._encoder = Encoder(self.config.system_id, self.config.component_id)
+        self._encoder = Encoder(self.config.system_id, self.config.component_id,
+                                signing_key=self.config.signing_key)
         self._requested.clear()
         self._next_due.clear()
         self.mode = self._default_mode
@@ -719,7 +724,7 @@ class FakeAutopilot:
             await asyncio.sleep(0.01)
 
     async def _receive_loop(self) -> None:
-        parser = Parser()
+        parser = Parser(signing_key=self.config.signing_key)  # signed: unsigned commands are dropped
         while True:
             try:
                 data = await self.transport.recv()
