@@ -4,10 +4,17 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+# numpy's OpenBLAS starts a thread per core for the LSTM's matrix-vector products; on a 2-core
+# companion computer they contend with the link and the autopilot's other work and make it
+# slower, not faster (docs/performance.md, "Threads"). One thread unless the user says otherwise;
+# set before numpy is imported. torch (training) has its own threads: --threads.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
