@@ -151,12 +151,21 @@ class DetectionPath:
         self.pipeline.push(rx)
 
     def pull_due(self) -> bool:
-        """Whether a :meth:`pull` now could complete a detector step (and so a detection).
+        """Whether a :meth:`pull` now could complete a detection, no later than pulling on
+        every datagram would.
 
-        The live service pulls only then: the aligner, features and TID run on a block of
-        samples at a time instead of on each datagram, and no detection comes any later.
+        A detection needs P above the threshold for ``persistence`` steps in a row. While no
+        model's last P is above its threshold, a run that fires must start in the steps not
+        processed yet, so they can wait until ``persistence`` of them are complete (one
+        pull per 50 ms for the shipped models); once a P is above, every step is pulled as soon
+        as it is complete. The aligner, features and TID then run on blocks instead of on each
+        datagram, and no detection comes any later.
         """
-        need = min(t.detector.steps.needed for t in self._tracked)
+        batch = 1
+        if not any(t.detector.last_p > t.detector.decision.threshold for t in self._tracked):
+            batch = min(t.detector.decision.persistence for t in self._tracked)
+        need = min(t.detector.steps.needed + (batch - 1) * t.detector.steps.decimation
+                   for t in self._tracked)
         return self.pipeline.aligner.ready_ticks() >= need
 
     def pull(self) -> list[Finding]:
