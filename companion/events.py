@@ -171,6 +171,19 @@ def _last_record(fd: int, size: int) -> tuple[int, dict[str, Any] | None]:
     return start, None
 
 
+def _last_state(fd: int, size: int) -> str | None:
+    """The ``to`` of the last ``state`` record in the last ``_TAIL_WINDOW`` bytes of a file."""
+    start = max(0, size - _TAIL_WINDOW)
+    for line in reversed(os.pread(fd, size - start, start).split(b"\n")):
+        if b'"state"' not in line:
+            continue
+        record = _is_record(line + b"\n")
+        if record is not None and record.get("kind") == "state":
+            to = record.get("detail", {}).get("to") if isinstance(record.get("detail"), dict) else None
+            return to if isinstance(to, str) else None
+    return None
+
+
 def _backup_name(index: int) -> str:
     return f"events.{index}.jsonl"
 
@@ -249,6 +262,11 @@ class EventLog:
         self.rotation_failures = 0
         self.last_error: str | None = None
         self.torn_bytes = 0
+        self.previous: dict[str, Any] | None = None
+        """The last record of the previous run, as found at open (None for a new log)."""
+        self.previous_state: str | None = None
+        """The state the previous run was last in (its last ``state`` record's ``to``), if the
+        end of the log holds one."""
         """Bytes moved out of ``events.jsonl`` into ``events.jsonl.torn`` since construction."""
         self._pending_torn = 0
         self._replaced = False
@@ -449,6 +467,8 @@ class EventLog:
         assert self._fd is not None
         _, record = _last_record(self._fd, self._size)
         if record is not None:
+            self.previous = record
+            self.previous_state = _last_state(self._fd, self._size)
             return int(record["seq"])
         for _, path in _backups(self.directory):
             fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
@@ -457,6 +477,7 @@ class EventLog:
             finally:
                 os.close(fd)
             if record is not None:
+                self.previous = record
                 return int(record["seq"])
         return 0
 

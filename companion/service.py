@@ -19,7 +19,8 @@ States, each change an event::
 Safety gate, checked at the detection, before any command: armed; in a mode the profile
 allows; above its minimum height; hovering when the interaction began (speed and tilt inside
 the profile's limits for its settle time, at the detection's onset: a pull itself moves the
-vehicle); every required stream fresh; the link up; detection enabled; the payload held. A
+vehicle); every required stream fresh, and a HEARTBEAT within 3.5 s (the armed state and the
+mode are its); the link up; detection enabled; the payload held. A
 failed check is an event naming it, and nothing is sent.
 
 Choices (documented, not accidental): a hold that the autopilot does not acknowledge aborts the
@@ -70,6 +71,7 @@ from companion.messages import (
     MAV_SEVERITY_NOTICE,
     MAV_SEVERITY_WARNING,
     MSG_ID_ATTITUDE,
+    MSG_ID_HEARTBEAT,
     MSG_ID_HIGHRES_IMU,
     MSG_ID_LOCAL_POSITION_NED,
     MSG_ID_POSITION_TARGET_LOCAL_NED,
@@ -96,6 +98,7 @@ REQUIRED_STREAMS = {MSG_ID_ATTITUDE: "ATTITUDE", MSG_ID_LOCAL_POSITION_NED: "LOC
                     MSG_ID_HIGHRES_IMU: "HIGHRES_IMU"}
 MAV_FRAME_LOCAL_NED = 1
 ONSET_LOOKBACK_S = 1.5
+HEARTBEAT_STALE_S = 3.5  # three 1 Hz heartbeats missed: armed and mode are no longer known
 _POSITION_ONLY = 0b0000_1101_1111_1000  # SET_POSITION_TARGET type_mask: use x, y, z (and yaw)
 _SEVERITIES = {"debug": MAV_SEVERITY_INFO, "info": MAV_SEVERITY_INFO, "notice": MAV_SEVERITY_NOTICE,
                "warning": MAV_SEVERITY_WARNING, "error": MAV_SEVERITY_ERROR,
@@ -223,11 +226,19 @@ class Service:
 
     async def run(self) -> None:
         """Run until cancelled (SIGINT/SIGTERM in ``companion run``)."""
+        prev = self.log.previous
+        previous_run = None if prev is None else {
+            "clean": prev.get("kind") == "stopped", "last_seq": prev.get("seq"),
+            "last_kind": prev.get("kind"), "last_state": self.log.previous_state}
+        crashed = previous_run is not None and not previous_run["clean"]
         self.emit("started", {"vehicle": self.name, "airframe": self.config.airframe.name,
                               "connection": self.config.connection,
                               "models": [m.card.isp for m in self.config.models],
                               "dry_run": self.config.dry_run, "enabled": self.enabled,
-                              "pid": os.getpid()}, severity="notice")
+                              "pid": os.getpid(), "previous_run": previous_run},
+                  severity="warning" if crashed else "notice",
+                  text=(f"restarted after a crash in {self.log.previous_state}: check the payload"
+                        if crashed else None))
         try:
             async with self.link, asyncio.TaskGroup() as tg:
                 tg.create_task(self._events_task(), name="events")
@@ -419,6 +430,8 @@ class Service:
             t = v.last.get(msg_id)
             if t is None or now - t > c.stale_s:
                 failed.append(f"{name} stale")
+        if not self._heartbeat_fresh(now):
+            failed.append("HEARTBEAT stale (armed and mode unknown)")
         if f is not None:
             hovering, _ = self._hovering_at(f.onset_us)
             if not hovering:
@@ -429,9 +442,15 @@ class Service:
 
     def _telemetry_healthy(self) -> bool:
         now = asyncio.get_running_loop().time()
-        return self.link.connected and all(
+        return self.link.connected and self._heartbeat_fresh(now) and all(
             (t := self.vehicle.last.get(i)) is not None and now - t <= max(self.config.stale_s, 1.0)
             for i in REQUIRED_STREAMS)
+
+    def _heartbeat_fresh(self, now: float) -> bool:
+        # the other streams may go on while the HEARTBEAT stops (a router's filter, a stream
+        # set to 0): the mode and the armed state it said would then be stale without notice
+        t = self.vehicle.last.get(MSG_ID_HEARTBEAT)
+        return t is not None and now - t <= HEARTBEAT_STALE_S
 
     # -- supervisor -------------------------------------------------------------------------
 
@@ -506,9 +525,11 @@ class Service:
         def age(h: StreamHealth) -> float | None:
             return None if h.last_mono is None else round(now - h.last_mono, 3)
 
+        hb = self.vehicle.last.get(MSG_ID_HEARTBEAT)
         return {"streams": {h.request.name: {"rate_hz": round(h.rate_hz, 1), "age_s": age(h),
                                               "missing": h.missing}
-                            for h in self.link.streams.values()}}
+                            for h in self.link.streams.values()},
+                "heartbeat_age_s": None if hb is None else round(now - hb, 3)}
 
     def _publish_status(self, healthy: bool) -> None:
         reasons = ([] if healthy else ["telemetry: " + ", ".join(self.gate()[:3])]) + (
@@ -518,6 +539,7 @@ class Service:
                   "telemetry_healthy": healthy, "event_log_healthy": self.log.healthy,
                   "event_log_error": self.log.last_error, "events_dropped": self.events_dropped,
                   "link_dropped": self.link.dropped, "ignored_senders": self.link.ignored,
+                  "link_degraded": self.link.degraded,
                   "p": {k: _round(p) for k, p in self.path.last_p.items()},
                   "detections": len(self.findings), **self._stream_report()}
         if self.mqtt is not None:
@@ -532,9 +554,13 @@ class Service:
         while True:
             n: LinkNotice = await self.link.notices.get()
             severity = {"lost": "warning", "stream_missing": "warning", "transport_closed": "warning",
-                        "other_sender": "notice", "stream_unavailable": "notice"}.get(n.kind, "info")
+                        "degraded": "warning", "other_sender": "notice", "stream_unavailable": "notice",
+                        "clean": "notice"}.get(n.kind, "info")
             text = {"lost": "link lost", "restored": "link restored",
-                    "stream_missing": f"stream {n.detail.get('stream')} missing"}.get(n.kind)
+                    "stream_missing": f"stream {n.detail.get('stream')} missing",
+                    "degraded": f"link degraded: {n.detail.get('lost_pct')}% lost, "
+                                f"{n.detail.get('garbled_pct')}% garbled",
+                    "clean": "link clean again"}.get(n.kind)
             self.emit("link", {"notice": n.kind, **n.detail}, severity=severity, text=text)
 
     async def _commands_task(self) -> None:
@@ -594,6 +620,7 @@ class Service:
             self.emit("error", {"what": "hold not acknowledged: release aborted, payload still held"},
                       severity="critical", text="hold failed: no release")
             return
+        held_at = asyncio.get_running_loop().time()
         self._set_state("releasing", self.config.airframe.release.method)
         released = None
         for attempt in range(1, self.config.release_attempts + 1):
@@ -605,7 +632,7 @@ class Service:
                       severity="critical", text=f"RELEASE FAILED ({out.result.value}) try {attempt}")
         if released is None:
             self._set_state("ready" if self.enabled else "hover_settling", "release failed: payload held")
-            await self._restore(mode_before)
+            await self._restore(mode_before, held_at)
             return
         self._set_state("released", f"{self.config.airframe.release.method} acknowledged")
         latency = asyncio.get_running_loop().time() - self._found_mono
@@ -613,7 +640,7 @@ class Service:
                                "onset_ms": int(f.onset_us // 1000)},
                   time_boot_ms=self._now_boot_ms(), severity="notice", text="payload released")
         await asyncio.sleep(self.config.airframe.hold.time_s)
-        await self._restore(mode_before)
+        await self._restore(mode_before, held_at)
         self.handovers += 1
         await self._regrab.wait()
         self._regrab.clear()
@@ -655,11 +682,25 @@ class Service:
         return await self._command(f"{word} (DO_SET_SERVO {r.servo} {pwm})", MAV_CMD_DO_SET_SERVO,
                                    (float(r.servo), float(pwm)))
 
-    async def _restore(self, mode_before: str) -> None:
+    async def _restore(self, mode_before: str, held_at: float) -> None:
         """Give the autopilot back the mode it had before the hold, unless someone (the pilot,
-        the ground station, a failsafe) has changed the mode since: theirs wins."""
+        the ground station, a failsafe) has changed the mode since: theirs wins.
+
+        The mode is read from a HEARTBEAT that came after the hold was acknowledged (``held_at``,
+        monotonic): an older one still shows the mode before the hold (a release that fails at
+        once is over before the next 1 Hz HEARTBEAT). Without one in :data:`HEARTBEAT_STALE_S`
+        the mode is unknown, and nothing is sent."""
         flavour = self.vehicle.flavour
-        if flavour is None or self.vehicle.mode == mode_before or mode_before.startswith("UNKNOWN"):
+        if flavour is None or mode_before.startswith("UNKNOWN"):
+            return
+        loop = asyncio.get_running_loop()
+        while self.vehicle.last.get(MSG_ID_HEARTBEAT, -math.inf) <= held_at:
+            if loop.time() > held_at + HEARTBEAT_STALE_S:
+                self.emit("command", {"what": f"no HEARTBEAT since the hold, the mode is unknown: "
+                                              f"{mode_before} not restored"}, severity="warning")
+                return
+            await asyncio.sleep(0.05)
+        if self.vehicle.mode == mode_before:
             return
         if self._hold_mode is not None and self.vehicle.mode != self._hold_mode:
             self.emit("command", {"what": f"mode is {self.vehicle.mode}, changed by someone else during "
