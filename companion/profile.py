@@ -197,9 +197,17 @@ def parse_profile(text: str, path: str | Path = "<string>") -> Profile:
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark is not None else "(file)"
-        raise ProfileError(path, where, f"not valid YAML: {getattr(exc, 'problem', exc)}") from None
+        problem = str(getattr(exc, "problem", None) or exc)
+        if "'\\t'" in problem:
+            problem += " (YAML indents with spaces, never with tabs)"
+        elif "constructor for the tag" in problem:
+            problem += " (a profile is plain data: tags such as !!python/object are refused, never run)"
+        raise ProfileError(path, where, f"not valid YAML: {problem}") from None
     except RecursionError:
         raise ProfileError(path, "(file)", "not valid YAML: nested too deeply") from None
+    if raw is None:
+        raise ProfileError(path, "(file)", "empty (no YAML in it); expected an airframe profile, see "
+                                           "airframes/TEMPLATE.yaml")
     r = _Reader(path)
     top = r.mapping(raw, "")
     r.keys(

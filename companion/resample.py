@@ -11,6 +11,13 @@ aligner adds at most one period of the slowest required stream of latency.
 Defined outcomes (each counted in :class:`AlignerStats`, the structural ones also reported as
 :class:`AlignerEvent`):
 
+* non-finite (a required stream's sample with a NaN or infinite value): dropped;
+* implausible (a finite value that no sensor or estimator gives, beyond :data:`LIMITS`: a
+  horizontal position beyond 10 000 km, an altitude beyond 100 km, a speed beyond 1000 m/s, a
+  specific force beyond 10 000 m/s² (1000 g), a body rate beyond 1000 rad/s): dropped, on the
+  optional position target too. Such a value is corruption, not flight, and a burst of them,
+  interpolated, can make the detector fire (bench/fuzz.py found one). Angles have no limit:
+  they enter the features only through sin, cos and wrapping;
 * duplicate (same stream, same timestamp): dropped;
 * reordered (older than the stream's newest, but not yet needed): put back in order;
 * late (older than a tick already emitted): dropped;
@@ -53,6 +60,16 @@ STREAM_FIELDS: dict[str, tuple[str, ...]] = {
     "servo": tuple(f"servo{i}" for i in range(1, 17)),
     "target": ("target_x", "target_y", "target_z", "target_vx", "target_vy", "target_vz"),
 }
+_POSITION = {"x": 1e7, "y": 1e7, "z": 1e5, "vx": 1e3, "vy": 1e3, "vz": 1e3}
+LIMITS: dict[str, dict[str, float]] = {
+    "attitude": {"rollspeed": 1e3, "pitchspeed": 1e3, "yawspeed": 1e3},
+    "position": _POSITION,
+    "imu": {"xacc": 1e4, "yacc": 1e4, "zacc": 1e4},
+    "target": {f"target_{k}": v for k, v in _POSITION.items()},
+}
+"""|value| beyond which a sample is corruption, not flight (see the module docstring)."""
+# the same, as (index in the stream's values, limit) pairs
+_LIMITS = {s: tuple((STREAM_FIELDS[s].index(k), v) for k, v in lim.items()) for s, lim in LIMITS.items()}
 REQUIRED = ("attitude", "position", "imu")
 OPTIONAL = ("servo", "target")
 _ANGLES = {"attitude": (0, 1, 2)}
@@ -101,6 +118,7 @@ class AlignerStats:
     gaps: int = 0
     reboots: int = 0
     non_finite: int = 0
+    implausible: int = 0  # a value beyond LIMITS
     held_back: int = 0  # far-back samples held as possible reboots and dropped
     clock_mismatch: int = 0
     ticks: int = 0
@@ -162,6 +180,9 @@ class Aligner:
             t = self._unwrap_servo(t)
         if stream in REQUIRED and not all(math.isfinite(v) for v in values):
             self.stats.non_finite += 1
+            return
+        if any(abs(values[i]) > lim for i, lim in _LIMITS.get(stream, ())):
+            self.stats.implausible += 1  # (a NaN, allowed in the target, compares false)
             return
         ts, vs = self._t[stream], self._v[stream]
         if ts and t <= ts[-1]:
