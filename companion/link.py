@@ -22,6 +22,7 @@ import contextlib
 import enum
 import re
 import struct
+from collections import deque
 from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, assert_never
@@ -70,6 +71,7 @@ from companion.messages import (
 from companion.transport import Transport, open_transport
 
 __all__ = [
+    "LATE_FRAMES",
     "MAGIC_V1",
     "MAGIC_V2",
     "MAX_FRAME_LEN",
@@ -124,6 +126,16 @@ _IMU_ACC_GYRO_UPDATED = (
 )
 
 _START = re.compile(rb"[\xfd\xfe]")
+LATE_FRAMES = 16
+"""A frame this many sequence numbers behind its sender's newest, or fewer, is counted as out of
+order; further behind, as a jump forward (frames lost)."""
+_MAX_SEQUENCED_SENDERS = 64
+DEGRADED = {"lost": 0.05, "garbled": 0.01, "disordered": 0.05}
+"""When the link reports itself ``degraded``, over :attr:`LinkConfig.quality_window_s`: the
+fraction of the frames sent that were lost, the fraction of the bytes received that were not
+part of a valid frame (corrupt frames and garbage), and the fraction of the frames that came
+twice or out of order."""
+_QUALITY_MIN_FRAMES = 50  # fewer frames in a window than this: too few to judge
 
 
 def _check_id(name: str, value: int) -> None:
@@ -450,7 +462,12 @@ class ParserStats:
 
     ``frames`` counts every frame accepted (``messages + other + unknown_id``); ``corrupt``
     counts frames that failed the CRC check; ``garbage_bytes`` counts every byte that was not
-    part of an accepted frame, the bytes of corrupt frames included.
+    part of an accepted frame, the bytes of corrupt frames included. ``lost``,
+    ``duplicates`` and ``out_of_order`` are estimated from each sender's sequence numbers
+    (checked frames only): a gap counts as lost, the same number twice in a row as a
+    duplicate, a number up to :data:`LATE_FRAMES` behind the newest as out of order (and no
+    longer lost). A gap of more than 255 frames is seen modulo 256; a sender that restarts its
+    numbering (a reboot) may count one gap.
     """
 
     frames: int = 0
@@ -460,6 +477,9 @@ class ParserStats:
     corrupt: int = 0
     garbage_bytes: int = 0
     unsigned: int = 0
+    lost: int = 0
+    duplicates: int = 0
+    out_of_order: int = 0
 
 
 class Parser:
@@ -490,6 +510,11 @@ class Parser:
         self._unknown_id = 0
         self._corrupt = 0
         self._garbage = 0
+        self._fed = 0
+        self._last_seq: dict[tuple[int, int], int] = {}  # sender → newest sequence number
+        self._lost = 0
+        self._duplicates = 0
+        self._out_of_order = 0
         #: set to a list to collect the bytes of every accepted frame (``companion record``)
         self.frames: list[bytes] | None = None
 
@@ -504,6 +529,9 @@ class Parser:
             corrupt=self._corrupt,
             garbage_bytes=self._garbage,
             unsigned=self._unsigned,
+            lost=self._lost,
+            duplicates=self._duplicates,
+            out_of_order=self._out_of_order,
         )
 
     @property
@@ -511,10 +539,19 @@ class Parser:
         """Bytes held back, waiting for the rest of a frame."""
         return len(self._buf)
 
-    def feed(self, data: bytes | bytearray | memoryview) -> list[Received]:
-        """Add ``data`` to the stream and return the messages completed by it, in order."""
+    @property
+    def bytes_fed(self) -> int:
+        """Bytes fed so far (what :attr:`ParserStats.garbage_bytes` is a part of)."""
+        return self._fed
+
+    def feed(self, data: bytes | bytearray | memoryview, *, sequence: bool = True) -> list[Received]:
+        """Add ``data`` to the stream and return the messages completed by it, in order.
+
+        ``sequence=False``: leave these frames out of the sequence counts (``lost``,
+        ``duplicates``, ``out_of_order``): bytes from someone who may claim a sender's ids."""
         buf = self._buf
         buf += data
+        self._fed += len(data)
         n = len(buf)
         out: list[Received] = []
         pos = 0
@@ -540,10 +577,14 @@ class Parser:
             if isinstance(result, Received):
                 out.append(result)
                 self._messages += 1
+                if sequence:
+                    self._sequence(buf, pos)
                 if self.frames is not None:
                     self.frames.append(bytes(buf[pos:end]))
             elif result is Skipped.OTHER:
                 self._other += 1
+                if sequence:
+                    self._sequence(buf, pos)
                 if self.frames is not None:
                     self.frames.append(bytes(buf[pos:end]))
             elif result is Skipped.UNSIGNED:
@@ -569,6 +610,28 @@ class Parser:
         del buf[:pos]
         self._offset += pos
         return out
+
+    def _sequence(self, buf: bytearray, pos: int) -> None:
+        """Count a gap, a duplicate or a late frame in the sequence of the frame at ``pos``."""
+        if buf[pos] == MAGIC_V2:
+            seq, key = buf[pos + 4], (buf[pos + 5], buf[pos + 6])
+        else:
+            seq, key = buf[pos + 2], (buf[pos + 3], buf[pos + 4])
+        last = self._last_seq.get(key)
+        if last is None:
+            if len(self._last_seq) < _MAX_SEQUENCED_SENDERS:
+                self._last_seq[key] = seq
+            return
+        behind = (last - seq) % 256
+        if behind == 0:
+            self._duplicates += 1
+        elif behind <= LATE_FRAMES:
+            self._out_of_order += 1
+            if self._lost:
+                self._lost -= 1  # counted as lost when the frame after it came first
+        else:
+            self._lost += (seq - last - 1) % 256
+            self._last_seq[key] = seq
 
     def _valid_frame_after(self, buf: bytearray, pos: int) -> bool:
         """Whether a complete frame with a valid CRC starts at or after ``pos`` in ``buf``."""
@@ -666,6 +729,7 @@ class LinkConfig:
     stream_grace_s: float = 3.0  # after a request, before the rate is judged
     stream_missing_s: float = 5.0  # a required stream silent this long is reported
     lost_after_s: float = 2.0  # no message from the autopilot this long: link lost
+    quality_window_s: float = 5.0  # frames lost, garbled, duplicated or reordered, judged over this
     queue: int = 20000  # received messages waiting for the consumer
     signing_key: bytes | None = field(default=None, repr=False)  # MAVLink 2 signing: sign, reject unsigned
 
@@ -677,7 +741,7 @@ class LinkConfig:
             if v is not None:
                 _check_id(name, v)
         for name in ("heartbeat_s", "command_timeout_s", "in_progress_timeout_s", "stream_check_s",
-                     "stream_grace_s", "stream_missing_s", "lost_after_s"):
+                     "stream_grace_s", "stream_missing_s", "lost_after_s", "quality_window_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and v > 0 and v < 3600):
                 raise ValueError(f"{name}={v!r}: expected seconds in (0, 3600)")
@@ -691,7 +755,9 @@ class LinkConfig:
 class LinkNotice:
     """Something the link noticed: ``kind`` is one of ``bound``, ``lost``, ``restored``,
     ``stream_missing``, ``stream_restored``, ``stream_unavailable``, ``rate_requested``,
-    ``transport_closed``, ``transport_reopened``, ``other_sender``."""
+    ``transport_closed``, ``transport_reopened``, ``other_sender``, ``degraded`` (frames lost,
+    garbled, duplicated or out of order beyond :data:`DEGRADED`, with the figures) and
+    ``clean`` (below half of each for a whole ``quality_window_s`` again)."""
 
     kind: str
     detail: dict[str, object]
@@ -751,11 +817,14 @@ class Link:
         self._locks: dict[int, asyncio.Lock] = {}
         self._task: asyncio.Task[None] | None = None
         self._window: dict[int, list[float]] = {s.msg_id: [] for s in config.streams}
-        self._other_senders: set[tuple[int, int]] = set()
+        self._other_senders: set[tuple[int, int, object]] = set()  # (system, component, address)
+        self._peer: object = None  # UDP: the bound autopilot's address (None: not known yet, or lost)
         self.tap: list[bytes] | None = None
         self._wake = asyncio.Event()
         self.sent = 0
         self.send_failures = 0
+        self.degraded = False  # see DEGRADED
+        self._quality: deque[tuple[float, ParserStats, int]] = deque()  # (mono, stats, bytes fed)
 
     # -- lifecycle --------------------------------------------------------------------------
 
@@ -819,14 +888,22 @@ class Link:
             now = loop.time()
             if self.tap is not None:
                 self.parser.frames = self.tap
+            # UDP: once bound, only the bound autopilot's address is the autopilot. Without this,
+            # anyone sending to our port as its system/component was taken for it (and, pinned
+            # to, got our commands); with MAVLink 2 signing they are dropped anyway.
+            src = getattr(self.transport, "last_from", None)
+            foreign = self._peer is not None and src is not None and src != self._peer
             bound = False
-            for rx in self.parser.feed(data):
-                bound |= self._received(now, rx)
-            if bound:
+            for rx in self.parser.feed(data, sequence=not foreign):
+                if foreign:
+                    self._ignore((rx.system_id, rx.component_id), src)
+                else:
+                    bound |= self._received(now, rx)
+            if bound and self._peer is None and src is not None:
+                self._peer = src
                 # answer the bound autopilot's address only, not whoever sent a datagram last
                 pin = getattr(self.transport, "pin", None)
-                src = getattr(self.transport, "last_from", None)
-                if pin is not None and src is not None:
+                if pin is not None:
                     pin(src)
 
     async def _reopen(self, wait_s: float) -> None:
@@ -895,11 +972,15 @@ class Link:
         self._ignore(key)
         return False
 
-    def _ignore(self, key: tuple[int, int]) -> None:
+    def _ignore(self, key: tuple[int, int], address: object = None) -> None:
+        """Count a message from someone else: another system or component, or (``address``) a
+        datagram from another address than the bound autopilot's, whatever ids it claims."""
         self.ignored += 1
-        if self.target is not None and key not in self._other_senders and len(self._other_senders) < 64:
-            self._other_senders.add(key)
-            self._notice("other_sender", {"system_id": key[0], "component_id": key[1]})
+        seen = (*key, address)
+        if self.target is not None and seen not in self._other_senders and len(self._other_senders) < 64:
+            self._other_senders.add(seen)
+            where = {} if address is None else {"address": _address(address)}
+            self._notice("other_sender", {"system_id": key[0], "component_id": key[1], **where})
 
     def _notice(self, kind: str, detail: dict[str, object]) -> None:
         try:
@@ -928,7 +1009,9 @@ class Link:
             if self.connected and self.last_rx_mono is not None and \
                     now - self.last_rx_mono > self.config.lost_after_s:
                 self.connected = False
+                self._peer = None  # the autopilot may come back from another address (a restart)
                 self._notice("lost", {"silent_s": round(now - self.last_rx_mono, 3)})
+            self._judge_quality(now)  # here, not in _watch: a stream request may hold that up
             await asyncio.sleep(min(self.config.heartbeat_s, self.config.lost_after_s / 4))
 
     async def command(self, command: int, params: Sequence[float] = (), *,
@@ -1035,6 +1118,46 @@ class Link:
                         self.streams[s.msg_id].requests >= 3:
                     continue  # an optional stream the autopilot does not have: stop asking
                 await self.request_stream(s)
+
+
+    def _judge_quality(self, now: float) -> None:
+        """Notice ``degraded`` when, over the last ``quality_window_s``, a fraction in
+        :data:`DEGRADED` is reached; ``clean`` when each is below half of it again."""
+        stats, fed = self.parser.stats, self.parser.bytes_fed
+        window = self._quality
+        window.append((now, stats, fed))
+        while len(window) > 1 and window[1][0] <= now - self.config.quality_window_s:
+            window.popleft()
+        t0, then, fed0 = window[0]
+        frames = stats.frames - then.frames
+        lost = stats.lost - then.lost
+        garbage = stats.garbage_bytes - then.garbage_bytes
+        disordered = stats.duplicates - then.duplicates + stats.out_of_order - then.out_of_order
+        if frames + lost < _QUALITY_MIN_FRAMES:
+            return  # silent, or too little to judge: the link's lost/restored say the rest
+        fractions = {"lost": lost / (frames + lost), "garbled": garbage / max(1, fed - fed0),
+                     "disordered": disordered / max(1, frames)}
+        worst = max(fractions[k] / DEGRADED[k] for k in DEGRADED)
+        bad = worst >= (0.5 if self.degraded else 1.0)  # clean again only below half of each limit
+        if bad == self.degraded:
+            return
+        self.degraded = not self.degraded
+        self._notice("degraded" if self.degraded else "clean",
+                     self._figures(now - t0, stats, then, fractions))
+
+    @staticmethod
+    def _figures(span_s: float, stats: ParserStats, then: ParserStats,
+                 fractions: dict[str, float]) -> dict[str, object]:
+        counts = ("corrupt", "garbage_bytes", "unknown_id", "duplicates", "out_of_order")
+        return {"window_s": round(span_s, 1), "frames": stats.frames - then.frames,
+                **{f"{k}_pct": round(100 * v, 1) for k, v in fractions.items()},
+                **{k: getattr(stats, k) - getattr(then, k) for k in counts}}
+
+
+def _address(addr: object) -> str:
+    if isinstance(addr, tuple) and len(addr) >= 2:
+        return f"{addr[0]}:{addr[1]}"
+    return str(addr)
 
 
 def msg_id_of(message: Message) -> int | None:
