@@ -1015,7 +1015,8 @@ class Link:
             await asyncio.sleep(min(self.config.heartbeat_s, self.config.lost_after_s / 4))
 
     async def command(self, command: int, params: Sequence[float] = (), *,
-                      timeout_s: float | None = None, retries: int | None = None) -> CommandOutcome:
+                      timeout_s: float | None = None, retries: int | None = None,
+                      within_s: float | None = None) -> CommandOutcome:
         """Send COMMAND_LONG to the bound autopilot and wait for its COMMAND_ACK.
 
         Each attempt waits ``timeout_s`` (default: the config's) for the ACK; without one the
@@ -1023,7 +1024,8 @@ class Link:
         ACK with MAV_RESULT_IN_PROGRESS stops the resending and extends the wait, up to the
         config's ``in_progress_timeout_s``. One command id is outstanding at a time (MAVLink
         keys ACKs by command id): a second call with the same id waits for the first.
-        Never raises for what the autopilot does; the result says what happened.
+        ``within_s`` caps the whole exchange (no resend, no wait after it). Never raises for
+        what the autopilot does; the result says what happened.
         """
         cfg = self.config
         timeout = cfg.command_timeout_s if timeout_s is None else timeout_s
@@ -1046,6 +1048,8 @@ class Link:
                                                 confirmation % 256, p))
                     attempts += 1
                     deadline = loop.time() + timeout
+                    if within_s is not None:
+                        deadline = min(deadline, t0 + within_s)
                     while True:
                         try:
                             async with asyncio.timeout_at(deadline):
@@ -1056,6 +1060,8 @@ class Link:
                             # the autopilot has it: stop resending, wait for the final ACK
                             heard_progress, progress = True, ack.progress
                             deadline = t0 + cfg.in_progress_timeout_s
+                            if within_s is not None:
+                                deadline = min(deadline, t0 + within_s)
                             fut = loop.create_future()
                             self._pending[command] = fut
                             continue
@@ -1067,6 +1073,8 @@ class Link:
                 if heard_progress:
                     return CommandOutcome(command, CommandResult.IN_PROGRESS, attempts,
                                           loop.time() - t0, progress)
+                if within_s is not None and loop.time() - t0 >= within_s:
+                    break
             return CommandOutcome(command, CommandResult.TIMED_OUT, attempts, loop.time() - t0)
 
     # -- streams ----------------------------------------------------------------------------

@@ -123,6 +123,7 @@ class ServiceConfig:
     status_file: Path | None = None
     stale_s: float = 0.5  # a required stream older than this fails the gate
     release_attempts: int = 3
+    release_deadline_s: float = 3.0  # after the detection: no release is sent or awaited later
     statustext: bool = True
     link: LinkConfig | None = None  # overrides the link settings built from the profile
     signing_key: bytes | None = field(default=None, repr=False)  # MAVLink 2 signing
@@ -590,13 +591,14 @@ class Service:
                 if self.state in ("detected", "holding", "releasing"):
                     self._set_state("hover_settling", "handover ended")
 
-    async def _command(self, what: str, command: int, params: Sequence[float]) -> CommandOutcome:
+    async def _command(self, what: str, command: int, params: Sequence[float],
+                       within_s: float | None = None) -> CommandOutcome:
         if self.config.dry_run:
             self.emit("command", {"what": what, "command": command, "params": list(params),
                                   "dry_run": True}, text=f"dry run: would {what}")
             return CommandOutcome(command, CommandResult.ACCEPTED, 0, 0.0)
         self.emit("command", {"what": what, "command": command, "params": _json_params(params)})
-        out = await self.link.command(command, params)
+        out = await self.link.command(command, params, within_s=within_s)
         self.last_outcomes.append((what, out))
         self.emit("ack", {"what": what, **out.describe()},
                   severity="info" if out.ok else "error",
@@ -623,15 +625,28 @@ class Service:
         held_at = asyncio.get_running_loop().time()
         self._set_state("releasing", self.config.airframe.release.method)
         released = None
+        loop = asyncio.get_running_loop()
+        unknown = False
         for attempt in range(1, self.config.release_attempts + 1):
-            out = await self._release(open_=True)
+            left = self.config.release_deadline_s - (loop.time() - self._found_mono)
+            if left <= 0:
+                break
+            out = await self._release(open_=True, within_s=left)
             if out.ok:
                 released = out
                 break
+            unknown |= out.result in (CommandResult.IN_PROGRESS, CommandResult.TIMED_OUT)
             self.emit("error", {"what": "release failed", "attempt": attempt, **out.describe()},
                       severity="critical", text=f"RELEASE FAILED ({out.result.value}) try {attempt}")
         if released is None:
-            self._set_state("ready" if self.enabled else "hover_settling", "release failed: payload held")
+            if unknown:
+                # the gripper may still be moving, or never heard us: say so, do not claim it holds
+                self.emit("error", {"what": "release not confirmed by the deadline: the gripper's state "
+                                            "is unknown", "deadline_s": self.config.release_deadline_s},
+                          severity="critical", text="RELEASE UNCONFIRMED: check the payload")
+            self._set_state("ready" if self.enabled else "hover_settling",
+                            "release unconfirmed: gripper state unknown" if unknown
+                            else "release failed: payload held")
             await self._restore(mode_before, held_at)
             return
         self._set_state("released", f"{self.config.airframe.release.method} acknowledged")
@@ -672,15 +687,15 @@ class Service:
                                   "z": _round(at.z)})
         return out
 
-    async def _release(self, *, open_: bool) -> CommandOutcome:
+    async def _release(self, *, open_: bool, within_s: float | None = None) -> CommandOutcome:
         r = self.config.airframe.release
         word = "release" if open_ else "grab"
         if r.method == "gripper":
             return await self._command(f"{word} (DO_GRIPPER)", MAV_CMD_DO_GRIPPER,
-                                       (float(r.gripper_instance), 0.0 if open_ else 1.0))
+                                       (float(r.gripper_instance), 0.0 if open_ else 1.0), within_s)
         pwm = r.pwm_open if open_ else r.pwm_closed
         return await self._command(f"{word} (DO_SET_SERVO {r.servo} {pwm})", MAV_CMD_DO_SET_SERVO,
-                                   (float(r.servo), float(pwm)))
+                                   (float(r.servo), float(pwm)), within_s)
 
     async def _restore(self, mode_before: str, held_at: float) -> None:
         """Give the autopilot back the mode it had before the hold, unless someone (the pilot,

@@ -508,15 +508,24 @@ def test_holds_and_releases_denied_failed_in_progress_for_ever_never_acknowledge
         errors = [e for e in fl.kinds("error") if e["severity"] == "critical"]
         assert errors and "release aborted" in errors[0]["detail"]["what"], name
         assert fl.service.state == "ready"
-    # a release that does not succeed: three tries, each critical, the hold given back, ready
-    for name, result in (("release denied", "denied"), ("release in progress for ever", "in_progress"),
-                         ("release never acknowledged", "timed_out")):
+    # a release that does not succeed: tried again while the deadline (3 s after the detection)
+    # allows, each failure critical, the hold given back, ready. Denied: three quick tries. In
+    # progress for ever or never acknowledged: one try takes the whole deadline, and then the
+    # gripper's state is unknown, which is said, never a release sent or awaited later.
+    for name, result, tries in (("release denied", "denied", 3),
+                                ("release in progress for ever", "in_progress", 1),
+                                ("release never acknowledged", "timed_out", 1)):
         fl = f[name]
         assert not released(fl) and fl.fake.gripper == "closed", name
-        assert _results(fl, "release") == [result] * 3, name
+        assert _results(fl, "release") == [result] * tries, name
         failures = [e for e in fl.kinds("error") if e["detail"].get("what") == "release failed"]
-        assert [e["detail"]["attempt"] for e in failures] == [1, 2, 3], name
+        assert [e["detail"]["attempt"] for e in failures] == list(range(1, tries + 1)), name
         assert all(e["severity"] == "critical" for e in failures)
+        unknown = [e for e in fl.kinds("error") if "not confirmed" in str(e["detail"].get("what"))]
+        assert bool(unknown) == (result != "denied"), name
+        last_grip = max(t for t, _ in fl.commands(grip))
+        detected = fl.kinds("detection")[0]["mono_s"]
+        assert last_grip - detected < 3.5, name  # nothing sent after the deadline
         assert _results(fl, "give control back") == ["accepted"] and fl.fake.mode == "POSCTL", name
         assert fl.service.state == "ready"
     # acknowledged only on the third transmission (confirmation 2): released, 2 s later
