@@ -863,6 +863,11 @@ class Link:
         while True:
             yield await self._queue.get()
 
+    @property
+    def queued(self) -> int:
+        """Messages received and not yet taken by the consumer."""
+        return self._queue.qsize()
+
     def pending_messages(self) -> list[tuple[float, Received]]:
         """Every message waiting in the queue, without waiting (may be empty)."""
         out = []

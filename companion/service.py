@@ -540,6 +540,8 @@ class Service:
                   "telemetry_healthy": healthy, "event_log_healthy": self.log.healthy,
                   "event_log_error": self.log.last_error, "events_dropped": self.events_dropped,
                   "link_dropped": self.link.dropped, "ignored_senders": self.link.ignored,
+                  "queues": {"events": self._events.qsize(), "link": self.link.queued,
+                             "notices": self.link.notices.qsize()},
                   "link_degraded": self.link.degraded,
                   "p": {k: _round(p) for k, p in self.path.last_p.items()},
                   "detections": len(self.findings), **self._stream_report()}
