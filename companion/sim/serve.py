@@ -201,9 +201,12 @@ _BATCH_US = 2000  # frames due this soon go out together (fewer wake-ups)
 _WATCH_S = 0.05
 _IN_PROGRESS_EVERY_S = 1.0
 _OFFBOARD_LOSS_S = 1.0  # PX4 COM_OF_LOSS_T
-_PX4_AUTO_SUB = {2: "AUTO.TAKEOFF", 3: "AUTO.LOITER", 4: "AUTO.MISSION", 5: "AUTO.RTL", 6: "AUTO.LAND",
-                 8: "AUTO.FOLLOW_TARGET", 9: "AUTO.PRECLAND"}
-_PX4_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED"}
+# DO_SET_MODE numbers → PX4 mode names, from the one table (companion.vehicle); the modes PX4
+# does not switch to on this command (AUTO.READY, RATTITUDE) are left out
+_PX4_AUTO_SUB = {sub: name for name, (main, sub) in PX4_MODES.items()
+                 if main == PX4_MODES["AUTO.LOITER"][0] and name != "AUTO.READY"}
+_PX4_MAIN = {main: name for name, (main, _) in PX4_MODES.items()
+             if main != PX4_MODES["AUTO.LOITER"][0] and name != "RATTITUDE"}
 _ARDU_GUIDED_FLAG_MODES = {"AUTO", "RTL", "LOITER", "AVOID_ADSB", "GUIDED", "CIRCLE", "POSHOLD", "BRAKE",
                            "SMART_RTL", "FOLLOW", "ZIGZAG", "AUTO_RTL"}
 _FLAG_MANUAL, _FLAG_STABILIZE, _FLAG_GUIDED, _FLAG_AUTO = 64, 16, 8, 4
