@@ -20,10 +20,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import enum
+import operator
 import re
 import struct
 from collections import deque
-from collections.abc import AsyncIterator, Sequence
+from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, assert_never
 
@@ -68,7 +69,7 @@ from companion.messages import (
     SetPositionTargetLocalNed,
     StatusText,
 )
-from companion.transport import Transport, open_transport
+from companion.transport import Datagram, Transport, UdpTransport, open_transport
 
 __all__ = [
     "LATE_FRAMES",
@@ -413,6 +414,47 @@ def load_signing_key(path: str) -> bytes:
     return hashlib.sha256(text).digest()
 
 
+def _fast(msg_id: int, names: Sequence[str], make: Any) -> tuple[Any, int, Any]:
+    """(struct, CRC extra, tuple → message) for one message, from pymavlink's own tables: its
+    struct (wire order, zero-padded extensions) and the wire index of each named field."""
+    cls = mavlink2.mavlink_map[msg_id]
+    assert sum(cls.lengths) == len(cls.lengths), f"message {msg_id} has arrays"
+    pick = operator.itemgetter(*(cls.orders[cls.fieldnames.index(n)] for n in names))
+    return cls.unpacker, cls.crc_extra, lambda t: make(pick(t))
+
+
+def _imu(v: tuple[Any, ...]) -> Message | None:
+    if v[7]:  # a second or third IMU (id > 0): only the primary one is a stream
+        return None
+    return HighresImu(v[0], v[1], v[2], v[3], v[4], v[5], v[6])
+
+
+_FAST: dict[int, tuple[Any, int, Any]] = {
+    MSG_ID_HEARTBEAT: _fast(MSG_ID_HEARTBEAT, (
+        "type", "autopilot", "base_mode", "custom_mode", "system_status"), lambda v: Heartbeat(*v)),
+    MSG_ID_ATTITUDE: _fast(MSG_ID_ATTITUDE, (
+        "time_boot_ms", "roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"),
+        lambda v: Attitude(*v)),
+    MSG_ID_LOCAL_POSITION_NED: _fast(MSG_ID_LOCAL_POSITION_NED, (
+        "time_boot_ms", "x", "y", "z", "vx", "vy", "vz"), lambda v: LocalPositionNed(*v)),
+    MSG_ID_HIGHRES_IMU: _fast(MSG_ID_HIGHRES_IMU, (
+        "time_usec", "xacc", "yacc", "zacc", "xgyro", "ygyro", "zgyro", "id"), _imu),
+    MSG_ID_SERVO_OUTPUT_RAW: _fast(MSG_ID_SERVO_OUTPUT_RAW, (
+        "time_usec", "port", *(f"servo{i}_raw" for i in range(1, SERVO_CHANNELS + 1))),
+        lambda v: ServoOutputRaw(v[0], v[1], v[2:])),
+    MSG_ID_POSITION_TARGET_LOCAL_NED: _fast(MSG_ID_POSITION_TARGET_LOCAL_NED, (
+        "time_boot_ms", "coordinate_frame", "type_mask", "x", "y", "z", "vx", "vy", "vz"),
+        lambda v: PositionTargetLocalNed(*v)),
+    MSG_ID_COMMAND_ACK: _fast(MSG_ID_COMMAND_ACK, (
+        "command", "result", "progress", "result_param2", "target_system", "target_component"),
+        lambda v: CommandAck(*v)),
+}
+"""The telemetry stream messages (and COMMAND_ACK), decoded without pymavlink's message objects:
+the same CRC, the same struct and field order (from pymavlink's tables), the same zero-padding
+of a truncated MAVLink 2 payload (``test_fast_decode_equals_pymavlink``)."""
+_CRC = mavlink2.mcrf4xx
+
+
 class FrameDecoder:
     """Decodes one complete frame (exactly :func:`frame_length` bytes) into a message.
 
@@ -420,15 +462,21 @@ class FrameDecoder:
     than the sender's last) are accepted; every other frame is :attr:`Skipped.UNSIGNED`.
     """
 
-    def __init__(self, *, signing_key: bytes | None = None) -> None:
+    def __init__(self, *, signing_key: bytes | None = None, fast: bool = True) -> None:
         self._mav = mavlink2.MAVLink(file=None)
         if signing_key is not None:
             _setup_signing(self._mav, signing_key)
+        # the fast path checks no signature: with a key, every frame goes through pymavlink
+        self._fast = fast and signing_key is None and _CRC is not None
 
     def decode(self, frame: bytes | bytearray) -> Received | Skipped:
         """The message in ``frame`` with its sender's ids, or why there is none. Never raises."""
         if len(frame) < 3 or (frame[0] == MAGIC_V2 and frame[2] & ~_IFLAG_SIGNED):
             return Skipped.CORRUPT
+        if self._fast:
+            got = self._decode_fast(frame)
+            if got is not None:
+                return got
         signing = self._mav.signing
         stream = None
         if signing.secret_key is not None and frame[0] == MAGIC_V2 and frame[2] & _IFLAG_SIGNED \
@@ -454,6 +502,35 @@ class FrameDecoder:
         if message is None:
             return Skipped.OTHER
         return Received(msg.get_srcSystem(), msg.get_srcComponent(), message)
+
+    @staticmethod
+    def _decode_fast(frame: bytes | bytearray) -> Received | Skipped | None:
+        """:meth:`decode` for an unsigned frame of a :data:`_FAST` message; None: not one."""
+        if frame[0] == MAGIC_V2:
+            if frame[2] or len(frame) < _HEADER_V2 + _CHECKSUM:
+                return None  # signed: pymavlink (it strips or checks the signature)
+            hl, msg_id, src = _HEADER_V2, frame[7] | frame[8] << 8 | frame[9] << 16, frame[5:7]
+        elif frame[0] == MAGIC_V1 and len(frame) >= _HEADER_V1 + _CHECKSUM:
+            hl, msg_id, src = _HEADER_V1, frame[5], frame[3:5]
+        else:
+            return None
+        spec = _FAST.get(msg_id)
+        if spec is None:
+            return None
+        unpacker, extra, make = spec
+        end = len(frame) - _CHECKSUM
+        if frame[1] != end - hl:
+            return Skipped.CORRUPT
+        if _CRC(bytes(frame[1:end]) + bytes((extra,)), 0xFFFF) != frame[end] | frame[end + 1] << 8:
+            return Skipped.CORRUPT
+        size = unpacker.size
+        payload = bytes(frame[hl:end])
+        if len(payload) < size:
+            payload += bytes(size - len(payload))  # MAVLink 2 drops trailing zeros
+        message = make(unpacker.unpack(payload[:size]))
+        if message is None:
+            return Skipped.OTHER
+        return Received(src[0], src[1], message)
 
 
 @dataclass(frozen=True, slots=True)
@@ -491,9 +568,10 @@ class Parser:
     :data:`MAX_FRAME_LEN` bytes are held back), unless a complete valid frame follows inside
     its declared length, which shows that its start byte was noise.
 
-    Speed, measured on one core (Python 3.11, pymavlink 2.4.50 with fastcrc): 90,000 to
-    105,000 messages/s for a stream of the six modelled messages fed 4 KiB at a time; about 60% of
-    that time is ``MAVLink.decode`` (see ``test_parse_speed`` in tests/test_link_codec.py).
+    Speed, measured on one core (Python 3.11, pymavlink 2.4.50 with fastcrc): about 180,000
+    messages/s for a stream of the six modelled messages fed 4 KiB at a time, with the telemetry
+    messages decoded by :data:`_FAST`; 90,000 to 105,000 through ``MAVLink.decode`` alone (see
+    ``test_parse_speed`` in tests/test_link_codec.py).
     """
 
     def __init__(self, *, signing_key: bytes | None = None) -> None:
@@ -789,7 +867,10 @@ class Link:
 
     Consumers read :meth:`messages` (the bound autopilot's messages, in arrival order, with
     the monotonic arrival time) and :attr:`notices`; they send with :meth:`command` (the
-    MAVLink command protocol) and :meth:`send`.
+    MAVLink command protocol) and :meth:`send`. A consumer that must see each message as soon
+    as it arrives gives a :meth:`listen` callback instead of reading :meth:`messages`: over UDP
+    the datagrams are then parsed and handed to it in the event loop's read callback, with no
+    task switch in between (what the service's detection path does).
     """
 
     def __init__(self, config: LinkConfig, transport: Transport | None = None) -> None:
@@ -820,6 +901,9 @@ class Link:
         self._other_senders: set[tuple[int, int, object]] = set()  # (system, component, address)
         self._peer: object = None  # UDP: the bound autopilot's address (None: not known yet, or lost)
         self.tap: list[bytes] | None = None
+        self._listener: Callable[[list[tuple[float, Received]]], None] | None = None
+        self._batch: list[tuple[float, Received]] = []
+        self._sink_error: asyncio.Future[None] | None = None
         self._wake = asyncio.Event()
         self.sent = 0
         self.send_failures = 0
@@ -850,6 +934,25 @@ class Link:
         assert self._transport is not None, "use the Link inside `async with`"
         return self._transport
 
+    def listen(self, callback: Callable[[list[tuple[float, Received]]], None] | None) -> None:
+        """Hand the bound autopilot's messages to ``callback`` instead of the :meth:`messages`
+        queue: ``(monotonic arrival, message)`` pairs, in arrival order, one call per read
+        (every datagram waiting, or one stream read). It runs in the event loop and must not
+        block; what it raises stops the link (:meth:`join` raises it). ``None``: the queue again.
+        """
+        self._listener = callback
+
+    async def join(self) -> None:
+        """Wait until the link's background work ends (it does not, until the link is left or
+        fails); raise what made it fail: a listener's exception, a transport that closed."""
+        assert self._task is not None, "use the Link inside `async with`"
+        await asyncio.wait({self._task})
+        exc = self._task.exception() if not self._task.cancelled() else None
+        while isinstance(exc, BaseExceptionGroup) and len(exc.exceptions) == 1:
+            exc = exc.exceptions[0]
+        if exc is not None:
+            raise exc
+
     async def _run(self) -> None:
         async with asyncio.TaskGroup() as tg:
             tg.create_task(self._reader(), name="link reader")
@@ -876,11 +979,14 @@ class Link:
         return out
 
     async def _reader(self) -> None:
-        loop = asyncio.get_running_loop()
         backoff = 0.5
         while True:
+            transport = self.transport
             try:
-                data = await self.transport.recv()
+                if isinstance(transport, UdpTransport):
+                    await self._read_datagrams(transport)
+                else:
+                    await self._read_stream(transport)
             except TransportClosed as exc:
                 if not self._own_transport:
                     raise
@@ -890,26 +996,70 @@ class Link:
                 backoff = min(backoff * 2, 10.0)
                 continue
             backoff = 0.5
+
+    async def _read_stream(self, transport: Transport) -> None:
+        """Read chunks until the transport closes (TransportClosed), one task wake-up each."""
+        loop = asyncio.get_running_loop()
+        while True:
+            data = await transport.recv()
             now = loop.time()
-            if self.tap is not None:
-                self.parser.frames = self.tap
-            # UDP: once bound, only the bound autopilot's address is the autopilot. Without this,
-            # anyone sending to our port as its system/component was taken for it (and, pinned
-            # to, got our commands); with MAVLink 2 signing they are dropped anyway.
-            src = getattr(self.transport, "last_from", None)
-            foreign = self._peer is not None and src is not None and src != self._peer
-            bound = False
-            for rx in self.parser.feed(data, sequence=not foreign):
-                if foreign:
-                    self._ignore((rx.system_id, rx.component_id), src)
-                else:
-                    bound |= self._received(now, rx)
-            if bound and self._peer is None and src is not None:
-                self._peer = src
-                # answer the bound autopilot's address only, not whoever sent a datagram last
-                pin = getattr(self.transport, "pin", None)
-                if pin is not None:
-                    pin(src)
+            self._ingest(now, data, getattr(transport, "last_from", None))
+            self._flush()
+
+    async def _read_datagrams(self, transport: UdpTransport) -> None:
+        """Take the transport's datagrams in its read callback (:meth:`_datagrams`) until it
+        closes or the listener raises."""
+        loop = asyncio.get_running_loop()
+        self._sink_error = loop.create_future()
+        transport.sink = self._datagrams
+        self._datagrams(transport.take_queued())
+        closed = asyncio.ensure_future(transport.wait_closed())
+        try:
+            await asyncio.wait({self._sink_error, closed}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            transport.sink = None
+            closed.cancel()
+        if self._sink_error.done():
+            self._sink_error.result()  # the listener's exception
+        raise TransportClosed(f"{transport.description}: closed")
+
+    def _datagrams(self, batch: list[Datagram]) -> None:
+        err = self._sink_error
+        if err is None or err.done():
+            return
+        try:
+            now = asyncio.get_running_loop().time()
+            for data, src in batch:
+                self._ingest(now, data, src)
+            self._flush()
+        except Exception as exc:  # raised in the loop's callback: hand it to _read_datagrams
+            err.set_exception(exc)
+
+    def _ingest(self, now: float, data: bytes, src: object) -> None:
+        """One datagram or stream read from ``src`` (None where the transport has no addresses)."""
+        if self.tap is not None:
+            self.parser.frames = self.tap
+        # UDP: once bound, only the bound autopilot's address is the autopilot. Without this,
+        # anyone sending to our port as its system/component was taken for it (and, pinned
+        # to, got our commands); with MAVLink 2 signing they are dropped anyway.
+        foreign = self._peer is not None and src is not None and src != self._peer
+        bound = False
+        for rx in self.parser.feed(data, sequence=not foreign):
+            if foreign:
+                self._ignore((rx.system_id, rx.component_id), src)
+            else:
+                bound |= self._received(now, rx)
+        if bound and self._peer is None and src is not None:
+            self._peer = src
+            # answer the bound autopilot's address only, not whoever sent a datagram last
+            pin = getattr(self.transport, "pin", None)
+            if pin is not None:
+                pin(src)
+
+    def _flush(self) -> None:
+        if self._batch and self._listener is not None:
+            batch, self._batch = self._batch, []
+            self._listener(batch)
 
     async def _reopen(self, wait_s: float) -> None:
         with contextlib.suppress(TransportClosed, LinkError):
@@ -951,6 +1101,9 @@ class Link:
             h.last_mono = now
             h.count += 1
             self._window[msg_id].append(now)
+        if self._listener is not None:
+            self._batch.append((now, rx))
+            return True
         if self._queue.full():
             self._queue.get_nowait()  # the oldest goes: the consumer has fallen behind
             self.dropped += 1

@@ -46,7 +46,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from companion import vehicle
-from companion.errors import ConfigError
+from companion.errors import ConfigError, LinkError
 from companion.events import Event, EventLog
 from companion.health import write_status
 from companion.interaction import DetectionPath, Finding
@@ -80,6 +80,7 @@ from companion.messages import (
     Attitude,
     Heartbeat,
     LocalPositionNed,
+    Received,
     SetPositionTargetLocalNed,
     StatusText,
 )
@@ -240,6 +241,7 @@ class Service:
                   severity="warning" if crashed else "notice",
                   text=(f"restarted after a crash in {self.log.previous_state}: check the payload"
                         if crashed else None))
+        self.link.listen(self._messages)
         try:
             async with self.link, asyncio.TaskGroup() as tg:
                 tg.create_task(self._events_task(), name="events")
@@ -316,14 +318,23 @@ class Service:
     # -- pipeline ---------------------------------------------------------------------------
 
     async def _pipeline_task(self) -> None:
-        async for first in self.link.messages():
-            batch = [first, *self.link.pending_messages()]
-            for mono, rx in batch:
-                self._observe(mono, rx)
-                self.path.push(rx)
-            if self.path.pull_due():
-                for f in self.path.pull():
-                    self._found(f)
+        """The detection path runs in the link's read callback (:meth:`_messages`): a
+        datagram's telemetry is turned into findings, and a detection queued for the actions
+        task, before the event loop does anything else. This task ends the service when the
+        link fails (the callback's exceptions included)."""
+        early = self.link.pending_messages()  # any that came before the listener was set
+        if early:
+            self._messages(early)
+        await self.link.join()
+        raise LinkError("the MAVLink link stopped")
+
+    def _messages(self, batch: list[tuple[float, Received]]) -> None:
+        for mono, rx in batch:
+            self._observe(mono, rx)
+            self.path.push(rx)
+        if self.path.pull_due():
+            for f in self.path.pull():
+                self._found(f)
 
     def _observe(self, mono: float, rx: Any) -> None:
         m, v = rx.message, self.vehicle

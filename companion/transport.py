@@ -17,7 +17,8 @@ connected in-memory ends, for tests that need no socket.
 A transport that can no longer carry bytes (a TCP peer closed, a serial device unplugged)
 raises :class:`~companion.errors.TransportClosed` from ``recv`` and ``send``; reopening is the
 caller's choice. Incoming datagrams wait in a bounded queue; what overflows is counted in
-``dropped``.
+``dropped``. UDP can instead hand each wake-up's datagrams to a callback
+(:attr:`UdpTransport.sink`), which the link uses to skip the queue and its task switch.
 """
 
 from __future__ import annotations
@@ -26,12 +27,13 @@ import asyncio
 import contextlib
 import os
 import socket
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Generic, Literal, Protocol, TypeVar
 
 from companion.errors import LinkError, TransportClosed
 
-__all__ = ["Endpoint", "Transport", "open_transport", "parse_connection", "pipe"]
+__all__ = ["Datagram", "Endpoint", "Transport", "UdpTransport", "open_transport", "parse_connection", "pipe"]
 
 T = TypeVar("T")
 Kind = Literal["udpin", "udpout", "tcp", "tcpin", "serial"]
@@ -132,6 +134,17 @@ class _Queue(Generic[T]):
             with contextlib.suppress(asyncio.QueueFull):
                 self._q.put_nowait(None)
 
+    def take_all(self) -> list[T]:
+        """Everything waiting, without waiting (the close marker stays)."""
+        out: list[T] = []
+        while not self._q.empty():
+            item = self._q.get_nowait()
+            if item is None:
+                self._q.put_nowait(None)
+                break
+            out.append(item)
+        return out
+
     async def get(self) -> T:
         if self.closed and self._q.empty():
             raise TransportClosed(f"{self._what}: closed")
@@ -142,31 +155,35 @@ class _Queue(Generic[T]):
         return item
 
 
-class _Datagrams(asyncio.DatagramProtocol):
-    def __init__(self, owner: UdpTransport) -> None:
-        self.owner = owner
+_DRAIN = 256  # datagrams read per wake-up at most (the loop then serves the others)
 
-    def datagram_received(self, data: bytes, addr: Any) -> None:
-        self.owner._received(data, addr)
-
-    def error_received(self, exc: Exception) -> None:
-        # ICMP port unreachable after a send to a peer that is not (yet) listening: harmless
-        self.owner.send_errors += 1
+Datagram = tuple[bytes, Any]
+"""(payload, the sender's address)."""
 
 
 class UdpTransport:
-    """``udpin`` (listen, answer the last sender) or ``udpout`` (a fixed peer)."""
+    """``udpin`` (listen, answer the last sender) or ``udpout`` (a fixed peer).
+
+    The socket is read by the event loop directly (``add_reader``): each wake-up reads every
+    datagram already waiting, up to :data:`_DRAIN`, so a burst (an autopilot sends its
+    streams' messages in the same tick) costs one wake-up, not one each. With a :attr:`sink`
+    set, a wake-up's datagrams go to it at once, in the loop's callback, instead of through
+    the queue behind :meth:`recv` (the link uses this: no task switch per datagram).
+    """
 
     def __init__(self, endpoint: Endpoint) -> None:
         self.endpoint = endpoint
         self.description = str(endpoint)
-        self._queue: _Queue[tuple[bytes, Any]] = _Queue(self.description)
-        self._transport: asyncio.DatagramTransport | None = None
+        self._queue: _Queue[Datagram] = _Queue(self.description)
+        self._sock: socket.socket | None = None
         self.peer: tuple[Any, ...] | None = None
         self.last_from: tuple[Any, ...] | None = None  # where the datagram last received came from
         self.pinned = False
-        self.send_errors = 0
+        self.send_errors = 0  # failed sends, and ICMP errors (a peer not listening yet)
         self.unsent = 0  # udpin sends before any peer was heard
+        #: called with each wake-up's datagrams, in the event loop, instead of queueing them
+        self.sink: Callable[[list[Datagram]], None] | None = None
+        self._closed = asyncio.Event()
 
     @property
     def dropped(self) -> int:
@@ -174,8 +191,8 @@ class UdpTransport:
 
     @property
     def local_address(self) -> tuple[str, int]:
-        assert self._transport is not None
-        addr = self._transport.get_extra_info("sockname")
+        assert self._sock is not None
+        addr = self._sock.getsockname()
         return str(addr[0]), int(addr[1])
 
     async def open(self) -> UdpTransport:
@@ -183,24 +200,52 @@ class UdpTransport:
         ep = self.endpoint
         try:
             if ep.kind == "udpin":
-                transport, _ = await loop.create_datagram_endpoint(
-                    lambda: _Datagrams(self), local_addr=(ep.host, ep.port), reuse_port=False)
+                infos = await loop.getaddrinfo(ep.host, ep.port, type=socket.SOCK_DGRAM,
+                                               flags=socket.AI_PASSIVE)
+                family, local = infos[0][0], infos[0][4]
             else:
                 infos = await loop.getaddrinfo(ep.host, ep.port, type=socket.SOCK_DGRAM)
                 self.peer = infos[0][4]
                 family = infos[0][0]
-                transport, _ = await loop.create_datagram_endpoint(
-                    lambda: _Datagrams(self), family=family,
-                    local_addr=("::" if family == socket.AF_INET6 else "0.0.0.0", 0))
+                local = ("::" if family == socket.AF_INET6 else "0.0.0.0", 0)
+            sock = socket.socket(family, socket.SOCK_DGRAM)
+            try:
+                sock.setblocking(False)
+                sock.bind(local)
+            except OSError:
+                sock.close()
+                raise
         except OSError as exc:
             raise LinkError(f"connection {ep}: {exc.strerror or exc}") from exc
-        self._transport = transport
+        self._sock = sock
+        loop.add_reader(sock.fileno(), self._readable)
         return self
 
-    def _received(self, data: bytes, addr: Any) -> None:
-        if self.endpoint.kind == "udpin" and not self.pinned:
-            self.peer = addr
-        self._queue.put((data, addr))
+    def _readable(self) -> None:
+        sock = self._sock
+        if sock is None:
+            return
+        got: list[Datagram] = []
+        for _ in range(_DRAIN):
+            try:
+                data, addr = sock.recvfrom(_READ)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                # ICMP port unreachable after a send to a peer that is not (yet) listening
+                self.send_errors += 1
+                continue
+            if self.endpoint.kind == "udpin" and not self.pinned:
+                self.peer = addr
+            got.append((data, addr))
+        if not got:
+            return
+        if self.sink is not None:
+            self.last_from = got[-1][1]
+            self.sink(got)
+        else:
+            for d in got:
+                self._queue.put(d)
 
     def pin(self, addr: tuple[Any, ...]) -> None:
         """``udpin``: send only to ``addr`` from now on (the bound autopilot's address, which
@@ -212,21 +257,33 @@ class UdpTransport:
         data, self.last_from = await self._queue.get()
         return data
 
+    def take_queued(self) -> list[Datagram]:
+        """The datagrams waiting behind :meth:`recv` (read before a :attr:`sink` was set)."""
+        return self._queue.take_all()
+
     async def send(self, data: bytes) -> None:
-        if self._transport is None or self._queue.closed:
+        if self._sock is None or self._queue.closed:
             raise TransportClosed(f"{self.description}: closed")
         if self.peer is None:
             self.unsent += 1
             return
         try:
-            self._transport.sendto(data, self.peer)
-        except OSError:
+            self._sock.sendto(data, self.peer)
+        except OSError:  # a full send buffer (BlockingIOError) or an ICMP error from before
             self.send_errors += 1
+
+    async def wait_closed(self) -> None:
+        """Return once :meth:`close` has been called."""
+        await self._closed.wait()
 
     async def close(self) -> None:
         self._queue.close()
-        if self._transport is not None:
-            self._transport.close()
+        self._closed.set()
+        if self._sock is not None:
+            with contextlib.suppress(Exception):
+                asyncio.get_running_loop().remove_reader(self._sock.fileno())
+            self._sock.close()
+            self._sock = None
 
 
 class StreamTransport:

@@ -334,3 +334,43 @@ def test_parse_speed(capsys: pytest.CaptureFixture[str]) -> None:
     assert count == len(SAMPLES) * 5000
     with capsys.disabled():
         print(f"\nParser: {count / elapsed:,.0f} messages/s ({count} messages, 4 KiB chunks)")
+
+
+# --- the fast decode path -------------------------------------------------------------------
+
+
+def _v1(frame: bytes) -> bytes:
+    """The same message as a MAVLink 1 frame (id < 256): the payload at its full wire size."""
+    msg_id = frame[7]
+    cls = mavlink2.mavlink_map[msg_id]
+    payload = (frame[10:-2] + bytes(cls.unpacker.size))[:cls.unpacker.size]
+    return v1_frame(msg_id, cls.crc_extra, payload, seq=frame[4], sys=frame[5], comp=frame[6])
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.one_of(any_message, st.builds(CommandAck, u16, u8, u8, st.integers(-2**31, 2**31 - 1), u8, u8),
+                 st.builds(Heartbeat, u8, u8, u8, u32, u8)),
+       u8, u8, st.integers(0, 3), st.integers(0, 80), st.integers(0, 255))
+def test_fast_decode_equals_pymavlink(message: Message, sys: int, comp: int, how: int, where: int,
+                                      byte: int) -> None:
+    """The telemetry messages skip pymavlink's decode; whatever the frame (MAVLink 1 or 2, a
+    corrupt byte anywhere, a second IMU, a truncated payload), the fast path gives what
+    pymavlink gives, message or reason."""
+    frame = bytearray(link.encode(message, system_id=sys, component_id=comp, seq=7))
+    if how == 1 and frame[7] < 256 and not frame[8] and not frame[9]:
+        frame = bytearray(_v1(bytes(frame)))
+    elif how == 2:
+        frame[where % len(frame)] = byte
+    elif how == 3 and frame[1] > 1:  # declared length and payload cut: a truncated send
+        cut = 1 + where % (frame[1] - 1)
+        frame = frame[:10 + frame[1] - cut] + frame[-2:]
+        frame[1] -= cut
+    fast, slow = link.FrameDecoder(), link.FrameDecoder(fast=False)
+    assert fast.decode(bytes(frame)) == slow.decode(bytes(frame))
+
+
+def test_fast_decode_drops_a_second_imu_as_pymavlink_path_does() -> None:
+    imu = mavlink2.MAVLink_highres_imu_message(5, 1, 2, 3, 4, 5, 6, 0, 0, 0, 0, 0, 0, 0, 63, id=1)
+    frame = bytes(imu.pack(mavlink2.MAVLink(file=None, srcSystem=1, srcComponent=1)))
+    assert link.FrameDecoder().decode(frame) is link.Skipped.OTHER
+    assert link.FrameDecoder(fast=False).decode(frame) is link.Skipped.OTHER
