@@ -134,9 +134,20 @@ def to_tid(transform: TidTransform, phys: Mapping[str, Array], refs: features.Re
     """
     tid: dict[str, Array] = {}
     for name, spec in FEATURES.items():
-        x = np.column_stack([phys[k] for k in transform.inputs(name)])
         # the deviation from the hover mean (NaN, so no TID value, until hover is latched)
         base = getattr(refs, name) if spec.hover_baseline else 0.0
+        if transform.filters[name].identity:
+            # no filter state: the value where every input is finite, the same as below
+            cols = [phys[k] for k in transform.inputs(name)]
+            ok = np.isfinite(cols[0])
+            for c in cols[1:]:
+                ok &= np.isfinite(c)
+            x0 = (cols[0] - base) + base if spec.hover_baseline else cols[0]
+            tid[name] = np.where(ok, x0, np.nan)
+            if len(ok):
+                armed[name] = bool(ok[-1])
+            continue
+        x = np.column_stack([phys[k] for k in transform.inputs(name)])
         if spec.hover_baseline:
             x = x.copy()
             x[:, 0] -= base

@@ -293,8 +293,9 @@ class Aligner:
             exact = ts[hi] == ticks
             span = ts[hi] - ts[lo]
             valid &= exact | ((idx > 0) & (span <= self.config.max_gap_s * 1e6))
-            for j in _ANGLES.get(s, ()):
-                vs[:, j] = np.unwrap(vs[:, j])
+            angles = list(_ANGLES.get(s, ()))
+            if angles:
+                vs[:, angles] = np.unwrap(vs[:, angles], axis=0)
             for j, name in enumerate(STREAM_FIELDS[s]):
                 col = np.interp(ticks, ts, vs[:, j])
                 if j in _ANGLES.get(s, ()) and j == 2:
@@ -309,10 +310,11 @@ class Aligner:
             ts = np.fromiter(self._t[s], dtype=np.float64, count=len(self._t[s]))
             vs = np.asarray(self._v[s], dtype=np.float64)
             idx = np.searchsorted(ts, ticks, side="right") - 1
-            fresh = (idx >= 0) & (ticks - ts[np.clip(idx, 0, None)] <= self.config.hold_s * 1e6)
+            at = np.maximum(idx, 0)
+            fresh = (idx >= 0) & (ticks - ts[at] <= self.config.hold_s * 1e6)
+            held = np.where(fresh[:, None], vs[at], np.nan)  # every field at once: one column each
             for j, name in enumerate(names):
-                col = vs[np.clip(idx, 0, None), j]
-                fields[name] = np.where(fresh, col, np.nan)
+                fields[name] = held[:, j]
         self._next_tick = k1 + 1
         self._emitted_until = k1 * self.period_us
         self._trim(self._emitted_until)

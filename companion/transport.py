@@ -184,6 +184,8 @@ class UdpTransport:
         #: called with each wake-up's datagrams, in the event loop, instead of queueing them
         self.sink: Callable[[list[Datagram]], None] | None = None
         self._closed = asyncio.Event()
+        self._buf = bytearray(_READ)  # a UDP datagram is at most 65,507 bytes over IPv4
+        self._view = memoryview(self._buf)
 
     @property
     def dropped(self) -> int:
@@ -226,9 +228,10 @@ class UdpTransport:
         if sock is None:
             return
         got: list[Datagram] = []
+        buf, view = self._buf, self._view
         for _ in range(_DRAIN):
             try:
-                data, addr = sock.recvfrom(_READ)
+                n, addr = sock.recvfrom_into(buf)  # into one buffer: no 64 KiB allocation each
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
@@ -237,7 +240,7 @@ class UdpTransport:
                 continue
             if self.endpoint.kind == "udpin" and not self.pinned:
                 self.peer = addr
-            got.append((data, addr))
+            got.append((bytes(view[:n]), addr))
         if not got:
             return
         if self.sink is not None:
