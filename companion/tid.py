@@ -200,6 +200,7 @@ class FeatureFilter:
         self.sos = [np.asarray(s, dtype=np.float64).reshape(-1, 6) for s in sos]
         self.identity = identity
         self._coef = [[tuple(float(c) for c in sec) for sec in s] for s in self.sos]
+        self._map: _BlockMap | None = None
         self.state: list[list[list[float]]] = []
         self.reset()
 
@@ -228,16 +229,105 @@ class FeatureFilter:
         return y
 
     def run(self, x: Array) -> Array:
-        """Array form: ``x`` has shape (n_samples, n_inputs); the state carries over."""
+        """Array form: ``x`` has shape (n_samples, n_inputs); the state carries over.
+
+        Blocks of up to :data:`BLOCK` samples (what the live service pulls: 10–50 at a time)
+        run as one linear map of the state and the inputs (:class:`_BlockMap`): a few small
+        matrix products instead of one ``sosfilt`` call per input, which costs 40 µs of
+        argument checking whatever the length. Longer blocks (a log replayed) use ``sosfilt``.
+        Both give the recursion's values to rounding (~1e-13 relative).
+        """
         x = np.asarray(x, dtype=np.float64)
         if x.ndim != 2 or x.shape[1] != self.n_inputs:
             raise ValueError(f"expected shape (n, {self.n_inputs}), got {x.shape}")
-        y = np.zeros(x.shape[0])
-        for j, s in enumerate(self.sos):
-            yj, zf = signal.sosfilt(s, x[:, j], zi=np.asarray(self.state[j]))
+        n = x.shape[0]
+        if n <= BLOCK and self.sos:
+            if self._map is None:
+                self._map = _BlockMap(self)
+            s = np.array([z for st in self.state for sec in st for z in sec])
+            y, s = self._map.run(s, x)
+            k = 0
+            for st in self.state:
+                for sec in st:
+                    sec[0], sec[1] = float(s[k]), float(s[k + 1])
+                    k += 2
+            return y
+        y = np.zeros(n)
+        for j, sos in enumerate(self.sos):
+            yj, zf = signal.sosfilt(sos, x[:, j], zi=np.asarray(self.state[j]))
             y += yj
             self.state[j] = [[float(a), float(b)] for a, b in zf]
         return y
+
+
+BLOCK = 64
+"""The longest block :meth:`FeatureFilter.run` maps in one step (longer ones: ``sosfilt``)."""
+
+
+class _BlockMap:
+    """A filter's cascade over ``n ≤ BLOCK`` samples as one linear map: with s the stacked
+    biquad states (two per section, input by input) and u_j the inputs,
+
+        y = O_n s + Σ_j H_j,n u_j,    s' = A^n s + Σ_j R_j,n u_j,
+
+    where O_n's rows are C A^t, H_j,n is the lower-triangular Toeplitz matrix of input j's
+    impulse response and R_j,n's columns are A^(n−1−i) B_j. (A, B, C, D) come from running one
+    step of the recursion from each unit state and each unit input; every n's matrices are
+    slices of the ones for BLOCK, built once.
+    """
+
+    def __init__(self, f: FeatureFilter) -> None:
+        sizes = [2 * s.shape[0] for s in f.sos]
+        k, m = sum(sizes), len(f.sos)
+        a, b = np.zeros((k, k)), np.zeros((k, m))
+        c, d = np.zeros(k), np.zeros(m)
+
+        def one_step(state: list[list[list[float]]], u: list[float]) -> tuple[float, list[float]]:
+            saved = f.state
+            f.state = state
+            try:
+                y = f.step(u)
+                return y, [z for st in f.state for sec in st for z in sec]
+            finally:
+                f.state = saved
+
+        def unpack(vec: Array) -> list[list[list[float]]]:
+            out, i = [], 0
+            for n2 in sizes:
+                out.append([[float(vec[i + 2 * q]), float(vec[i + 2 * q + 1])] for q in range(n2 // 2)])
+                i += n2
+            return out
+
+        for i in range(k):
+            e = np.zeros(k)
+            e[i] = 1.0
+            c[i], col = one_step(unpack(e), [0.0] * m)
+            a[:, i] = col
+        for j in range(m):
+            u = [0.0] * m
+            u[j] = 1.0
+            d[j], col = one_step(unpack(np.zeros(k)), u)
+            b[:, j] = col
+        n = BLOCK
+        powers = [np.eye(k)]
+        for _ in range(n):
+            powers.append(a @ powers[-1])
+        self.obs = np.stack([c @ powers[t] for t in range(n)])  # (n, k): C A^t
+        ab = np.stack([powers[t] @ b for t in range(n)])  # (n, k, m): A^t B
+        h = np.concatenate([d[None, :], np.einsum("k,tkm->tm", c, ab[:-1])])  # (n, m)
+        lag = np.subtract.outer(np.arange(n), np.arange(n))
+        self.toeplitz = np.where((lag >= 0)[:, :, None], h[np.clip(lag, 0, None)], 0.0)  # (n, n, m)
+        self.powers = powers
+        self.ab = ab
+
+    def run(self, s: Array, u: Array) -> tuple[Array, Array]:
+        n = u.shape[0]
+        y = self.obs[:n] @ s
+        s_next = self.powers[n] @ s
+        for j in range(u.shape[1]):
+            y += self.toeplitz[:n, :n, j] @ u[:, j]
+            s_next += self.ab[n - 1::-1, :, j].T @ u[:, j] if n else 0.0
+        return y, s_next
 
 
 def realise(h: TransferFunction, n_inputs: int, rate_hz: float) -> FeatureFilter:

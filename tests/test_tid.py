@@ -107,6 +107,31 @@ def test_streaming_equals_array_form() -> None:
         assert np.max(np.abs(arr - stream)) < 1e-10 * max(1.0, np.max(np.abs(arr)))
 
 
+def test_blocks_of_any_length_equal_the_recursion_and_carry_the_state() -> None:
+    """The live service pulls 1–64 samples at a time (the block map), a replay thousands (sosfilt):
+    the same values as the per-sample recursion, with the state carried across blocks."""
+    every = dict.fromkeys(FEATURES, True)
+    full = dict.fromkeys(FEATURES, "full")
+    rng = np.random.default_rng(7)
+    for name, spec in FEATURES.items():
+        t1 = TidTransform(HEXA, BASE, variants=full, measured_derivatives=every)  # type: ignore[arg-type]
+        t2 = TidTransform(HEXA, BASE, variants=full, measured_derivatives=every)  # type: ignore[arg-type]
+        x = _inputs(3000, len(spec.inputs), seed=5)
+        if spec.offset:
+            x[:, 0] += spec.offset
+        t1.restart(name, list(x[0]))
+        t2.restart(name, list(x[0]))
+        sizes = [1, 2, 10, 50, 63, 64, 65, 500, 1]
+        sizes += list(rng.integers(1, 80, size=60))
+        cut = np.cumsum(sizes)
+        cut = cut[cut < len(x)]
+        blocks = np.concatenate([t1.run(name, part) for part in np.split(x, cut)])
+        stream = np.array([t2.step(name, list(row)) for row in x])
+        assert np.max(np.abs(blocks - stream)) < 1e-10 * max(1.0, np.max(np.abs(stream))), name
+        s1, s2 = (np.array([z for st in t.filters[name].state for sec in st for z in sec]) for t in (t1, t2))
+        assert np.max(np.abs(s1 - s2)) < 1e-10 * max(1.0, np.max(np.abs(s2))), name
+
+
 def test_steady_state_reset_starts_without_transient() -> None:
     t = TidTransform(HEXA, BASE, variants={"zacc": "full"}, measured_derivatives={"e_z": True})
     assert not t.filters["zacc"].identity  # the offset path through a real filter
