@@ -1174,13 +1174,16 @@ class Link:
 
     async def command(self, command: int, params: Sequence[float] = (), *,
                       timeout_s: float | None = None, retries: int | None = None,
-                      within_s: float | None = None) -> CommandOutcome:
+                      within_s: float | None = None,
+                      in_progress_s: float | None = None) -> CommandOutcome:
         """Send COMMAND_LONG to the bound autopilot and wait for its COMMAND_ACK.
 
         Each attempt waits ``timeout_s`` (default: the config's) for the ACK; without one the
         command is sent again with ``confirmation`` incremented, ``retries`` times at most. An
         ACK with MAV_RESULT_IN_PROGRESS stops the resending and extends the wait, up to the
-        config's ``in_progress_timeout_s``. One command id is outstanding at a time (MAVLink
+        config's ``in_progress_timeout_s`` (``in_progress_s`` for this call; the result is then
+        IN_PROGRESS, and the caller may send the command again: the final ACK can be the frame
+        that was lost). One command id is outstanding at a time (MAVLink
         keys ACKs by command id): a second call with the same id waits for the first.
         ``within_s`` caps the whole exchange (no resend, no wait after it). Never raises for
         what the autopilot does; the result says what happened.
@@ -1217,7 +1220,8 @@ class Link:
                         if ack.result == MAV_RESULT_IN_PROGRESS:
                             # the autopilot has it: stop resending, wait for the final ACK
                             heard_progress, progress = True, ack.progress
-                            deadline = t0 + cfg.in_progress_timeout_s
+                            deadline = t0 + (cfg.in_progress_timeout_s if in_progress_s is None
+                                             else in_progress_s)
                             if within_s is not None:
                                 deadline = min(deadline, t0 + within_s)
                             fut = loop.create_future()

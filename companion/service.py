@@ -125,6 +125,9 @@ class ServiceConfig:
     stale_s: float = 0.5  # a required stream older than this fails the gate
     release_attempts: int = 3
     release_deadline_s: float = 3.0  # after the detection: no release is sent or awaited later
+    # a release answered IN_PROGRESS whose final ACK has not come this long after it was sent is
+    # sent again (the final ACK may be the frame a lossy link dropped; opening twice is harmless)
+    release_progress_s: float = 1.5
     statustext: bool = True
     link: LinkConfig | None = None  # overrides the link settings built from the profile
     signing_key: bytes | None = field(default=None, repr=False)  # MAVLink 2 signing
@@ -605,13 +608,14 @@ class Service:
                     self._set_state("hover_settling", "handover ended")
 
     async def _command(self, what: str, command: int, params: Sequence[float],
-                       within_s: float | None = None) -> CommandOutcome:
+                       within_s: float | None = None, *,
+                       in_progress_s: float | None = None) -> CommandOutcome:
         if self.config.dry_run:
             self.emit("command", {"what": what, "command": command, "params": list(params),
                                   "dry_run": True}, text=f"dry run: would {what}")
             return CommandOutcome(command, CommandResult.ACCEPTED, 0, 0.0)
         self.emit("command", {"what": what, "command": command, "params": _json_params(params)})
-        out = await self.link.command(command, params, within_s=within_s)
+        out = await self.link.command(command, params, within_s=within_s, in_progress_s=in_progress_s)
         self.last_outcomes.append((what, out))
         self.emit("ack", {"what": what, **out.describe()},
                   severity="info" if out.ok else "error",
@@ -648,7 +652,15 @@ class Service:
             if out.ok:
                 released = out
                 break
-            unknown |= out.result in (CommandResult.IN_PROGRESS, CommandResult.TIMED_OUT)
+            moving = out.result is CommandResult.IN_PROGRESS or (
+                unknown and out.result is CommandResult.TEMPORARILY_REJECTED)  # PX4: "busy moving"
+            if moving:
+                # the gripper is moving, or its final ACK was lost: ask again (idempotent)
+                unknown = True
+                self.emit("command", {"what": "release in progress, not yet confirmed: asking again",
+                                      "attempt": attempt, **out.describe()}, severity="warning")
+                continue
+            unknown |= out.result is CommandResult.TIMED_OUT
             self.emit("error", {"what": "release failed", "attempt": attempt, **out.describe()},
                       severity="critical", text=f"RELEASE FAILED ({out.result.value}) try {attempt}")
         if released is None:
@@ -705,7 +717,8 @@ class Service:
         word = "release" if open_ else "grab"
         if r.method == "gripper":
             return await self._command(f"{word} (DO_GRIPPER)", MAV_CMD_DO_GRIPPER,
-                                       (float(r.gripper_instance), 0.0 if open_ else 1.0), within_s)
+                                       (float(r.gripper_instance), 0.0 if open_ else 1.0), within_s,
+                                       in_progress_s=self.config.release_progress_s if open_ else None)
         pwm = r.pwm_open if open_ else r.pwm_closed
         return await self._command(f"{word} (DO_SET_SERVO {r.servo} {pwm})", MAV_CMD_DO_SET_SERVO,
                                    (float(r.servo), float(pwm)), within_s)

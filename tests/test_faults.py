@@ -466,6 +466,23 @@ def _policy(command: int, answer: str = "accept", from_retry: int = 0) -> dict[s
     return {"policies": {command: CommandPolicy(answer, from_retry)}}  # type: ignore[arg-type]
 
 
+def test_a_release_whose_final_ack_is_lost_is_asked_again_and_confirmed(tmp_path: Path) -> None:
+    """PX4's gripper answers IN_PROGRESS, opens, and its ACCEPTED is the frame the link loses:
+    the service asks again 1.5 s after the first try (opening an open gripper is harmless) and
+    has the release confirmed within the 3 s deadline, instead of reporting it unknown."""
+    serve = {"policies": {MAV_CMD_DO_GRIPPER: CommandPolicy(lose_final=1)}}
+    fl = flights({"final ACK lost": flight(tmp_path, BASE, "sdp", 1, serve=serve, stop_when=opened)})[
+        "final ACK lost"]
+    ran_through("final ACK lost", fl)
+    released_after_the_pull("final ACK lost", fl)
+    assert _results(fl, "release") == ["in_progress", "accepted"]
+    asked = [c for _, c in fl.commands(MAV_CMD_DO_GRIPPER)]
+    assert len(asked) == 2 and all(c.params[1] == 0.0 for c in asked)  # both: release
+    assert not [e for e in fl.kinds("error") if e["severity"] == "critical"]
+    again = [e for e in fl.kinds("command") if "asking again" in str(e["detail"].get("what"))]
+    assert len(again) == 1 and again[0]["severity"] == "warning"
+
+
 def _back_to_ready(fake: FakeAutopilot, s: Service) -> bool:
     """After a handover that failed: ready again, and the autopilot back in its mode."""
     return s.state == "ready" and "holding" in s.history and fake.mode == "POSCTL"
@@ -509,17 +526,18 @@ def test_holds_and_releases_denied_failed_in_progress_for_ever_never_acknowledge
         assert errors and "release aborted" in errors[0]["detail"]["what"], name
         assert fl.service.state == "ready"
     # a release that does not succeed: tried again while the deadline (3 s after the detection)
-    # allows, each failure critical, the hold given back, ready. Denied: three quick tries. In
-    # progress for ever or never acknowledged: one try takes the whole deadline, and then the
+    # allows, each failure critical, the hold given back, ready. Denied: three quick tries. Never
+    # acknowledged: one try (with its resends) takes the whole deadline. In progress for ever:
+    # asked again after 1.5 s (its final ACK may have been lost), not a failure. Then the
     # gripper's state is unknown, which is said, never a release sent or awaited later.
-    for name, result, tries in (("release denied", "denied", 3),
-                                ("release in progress for ever", "in_progress", 1),
-                                ("release never acknowledged", "timed_out", 1)):
+    for name, result, tries, failed in (("release denied", "denied", 3, 3),
+                                        ("release in progress for ever", "in_progress", 2, 0),
+                                        ("release never acknowledged", "timed_out", 1, 1)):
         fl = f[name]
         assert not released(fl) and fl.fake.gripper == "closed", name
         assert _results(fl, "release") == [result] * tries, name
         failures = [e for e in fl.kinds("error") if e["detail"].get("what") == "release failed"]
-        assert [e["detail"]["attempt"] for e in failures] == list(range(1, tries + 1)), name
+        assert [e["detail"]["attempt"] for e in failures] == list(range(1, failed + 1)), name
         assert all(e["severity"] == "critical" for e in failures)
         unknown = [e for e in fl.kinds("error") if "not confirmed" in str(e["detail"].get("what"))]
         assert bool(unknown) == (result != "denied"), name

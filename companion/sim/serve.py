@@ -232,10 +232,13 @@ class CommandPolicy:
     ``temporarily_rejected``, ``unsupported`` (that result, and no effect), ``in_progress``
     (IN_PROGRESS at once and every second, never a final answer, no effect) or ``ignore`` (no
     answer at all). ``from_retry``: transmissions with a ``confirmation`` below it go unanswered.
+    ``lose_final``: the first that many final answers that follow an IN_PROGRESS (PX4's gripper)
+    are not sent, as if the link had lost them; the action itself happens.
     """
 
     answer: Answer = "accept"
     from_retry: int = 0
+    lose_final: int = 0
 
     def __post_init__(self) -> None:
         if self.answer not in ANSWERS:
@@ -244,6 +247,9 @@ class CommandPolicy:
                 and 0 <= self.from_retry <= 255):
             raise ScenarioError(f"policy from_retry={self.from_retry!r}: expected a confirmation "
                                 "number from 0 to 255")
+        if not (isinstance(self.lose_final, int) and not isinstance(self.lose_final, bool)
+                and 0 <= self.lose_final <= 255):
+            raise ScenarioError(f"policy lose_final={self.lose_final!r}: expected a count from 0 to 255")
 
 
 @dataclass(frozen=True, slots=True)
@@ -462,6 +468,7 @@ class FakeAutopilot:
         self._target: SetPositionTargetLocalNed | None = None  # reflected in POSITION_TARGET_LOCAL_NED
         self._offboard_setpoint: tuple[float, SetPositionTargetLocalNed] | None = None
         self._gripper_pending: tuple[int, tuple[int, int], float, int] | None = None  # action, to, due, gen
+        self._finals_lost = 0  # final answers withheld by a lose_final policy
         self._in_progress: dict[int, tuple[tuple[int, int], float, int]] = {}  # cmd → to, next, gen
 
     # -- observable state ----------------------------------------------------------------------
@@ -756,7 +763,13 @@ class FakeAutopilot:
                 action, to, _, gen = pending
                 if gen == self._generation:
                     self.gripper = "open" if action == 0 else "closed"
-                    self._ack(MAV_CMD_DO_GRIPPER, MAV_RESULT_ACCEPTED, to)
+                    policy = self.config.policies.get(MAV_CMD_DO_GRIPPER)
+                    if policy is not None and self._finals_lost < policy.lose_final:
+                        self._finals_lost += 1
+                        self._record("ack", f"final answer to DO_GRIPPER not sent: policy lose_final "
+                                            f"({self._finals_lost}/{policy.lose_final})")
+                    else:
+                        self._ack(MAV_CMD_DO_GRIPPER, MAV_RESULT_ACCEPTED, to)
             for cmd, (to, nxt, gen) in list(self._in_progress.items()):
                 if gen != self._generation:
                     del self._in_progress[cmd]
