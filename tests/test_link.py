@@ -34,6 +34,7 @@ from companion.messages import (
     CommandAck,
     CommandLong,
     Heartbeat,
+    Message,
     Received,
 )
 from companion.transport import Transport, open_transport, pipe
@@ -285,6 +286,44 @@ def test_over_real_udp_sockets() -> None:
                 await _until(lambda: any(isinstance(r.message, Heartbeat) for r in peer.received))
         finally:
             task.cancel()
+            await autopilot.close()
+            await listen.close()
+
+    asyncio.run(main())
+
+
+def test_a_listener_gets_each_udp_wake_up_at_once_and_its_error_stops_the_link() -> None:
+    """Over UDP a listener is called in the socket's read callback with every waiting datagram's
+    messages, in order, none through the queue; an exception it raises is not lost in the event
+    loop's log: ``join`` raises it (the service then stops, and systemd restarts it)."""
+    async def main() -> None:
+        listen = await open_transport("udpin:127.0.0.1:0")
+        port = listen.local_address[1]  # type: ignore[attr-defined]
+        autopilot = await open_transport(f"udpout:127.0.0.1:{port}")
+        peer = Peer(autopilot)
+        got: list[list[Message]] = []
+
+        def listener(batch: list[tuple[float, Received]]) -> None:
+            got.append([rx.message for _, rx in batch])
+            if any(isinstance(m, Attitude) and m.time_boot_ms == 99 for m in got[-1]):
+                raise RuntimeError("listener failed on purpose")
+
+        cfg = LinkConfig(f"udpin:127.0.0.1:{port}", **FAST)  # type: ignore[arg-type]
+        try:
+            async with Link(cfg, listen) as link:
+                link.listen(listener)
+                await peer.send(HB)
+                await _until(lambda: link.connected)
+                for t in range(1, 6):
+                    await peer.send(Attitude(t, 0.1, 0, 0, 0, 0, 0))
+                await _until(lambda: sum(len(b) for b in got) >= 6)
+                flat = [m for b in got for m in b]
+                assert flat[0] == HB and [m.time_boot_ms for m in flat[1:]] == [1, 2, 3, 4, 5]  # type: ignore[union-attr]
+                assert link.pending_messages() == [] and link.queued == 0
+                await peer.send(Attitude(99, 0.1, 0, 0, 0, 0, 0))
+                with pytest.raises(RuntimeError, match="on purpose"):
+                    await asyncio.wait_for(link.join(), 5.0)
+        finally:
             await autopilot.close()
             await listen.close()
 
