@@ -904,6 +904,7 @@ class Link:
         self._listener: Callable[[list[tuple[float, Received]]], None] | None = None
         self._batch: list[tuple[float, Received]] = []
         self._sink_error: asyncio.Future[None] | None = None
+        self._failure_raised = False  # join() has raised the link's failure
         self._wake = asyncio.Event()
         self.sent = 0
         self.send_failures = 0
@@ -918,16 +919,25 @@ class Link:
         self._task = asyncio.create_task(self._run(), name=f"link {self.config.connection}")
         return self
 
-    async def __aexit__(self, *exc: object) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
-        if self._transport is not None and self._own_transport:
-            await self._transport.close()
-        for fut in self._pending.values():
-            if not fut.done():
-                fut.cancel()
+    async def __aexit__(self, exc_type: object, *exc: object) -> None:
+        try:
+            if self._task is not None:
+                self._task.cancel()
+                try:
+                    await self._task
+                except asyncio.CancelledError:
+                    pass
+                except Exception:
+                    # the link failed: raise it here unless join() raised it already or the
+                    # block is leaving with an exception of its own (that one goes on)
+                    if not self._failure_raised and exc_type is None:
+                        raise
+        finally:
+            if self._transport is not None and self._own_transport:
+                await self._transport.close()
+            for fut in self._pending.values():
+                if not fut.done():
+                    fut.cancel()
 
     @property
     def transport(self) -> Transport:
@@ -951,6 +961,7 @@ class Link:
         while isinstance(exc, BaseExceptionGroup) and len(exc.exceptions) == 1:
             exc = exc.exceptions[0]
         if exc is not None:
+            self._failure_raised = True
             raise exc
 
     async def _run(self) -> None:

@@ -4,8 +4,10 @@ One :class:`Service` runs one vehicle, as one ``asyncio.TaskGroup`` of named tas
 
 - **link**: :class:`~companion.link.Link` (heartbeat, binding, streams, commands);
 - **pipeline**: the bound autopilot's messages → :class:`~companion.interaction.DetectionPath`
-  (align → features → TID → steps → LSTM → decision), in the batches the socket delivers;
-  the latest state (armed, mode, height, speed, tilt, freshness) for the gate;
+  (align → features → TID → steps → LSTM → decision), in the batches the socket delivers, run
+  in the link's read callback (:meth:`Service._messages`, no task switch per datagram); the
+  latest state (armed, mode, height, speed, tilt, freshness) for the gate; the task itself
+  only ends the service when the link fails;
 - **supervisor**: the state machine, every 50 ms, and the health it publishes;
 - **actions**: the handover, one at a time: gate → hold → release → give control back;
 - **events**: every event to the JSONL log (fsynced), STATUSTEXT and MQTT, in order;
@@ -26,6 +28,9 @@ failed check is an event naming it, and nothing is sent.
 Choices (documented, not accidental): a hold that the autopilot does not acknowledge aborts the
 handover (no release without a hold); a release that fails is retried ``release_attempts``
 times and then reported as critical, with the payload still held and the service ready again;
+no release is sent or awaited later than ``release_deadline_s`` after the detection, and one
+still IN_PROGRESS ``release_progress_s`` after it was sent is sent again (its final ACK may be
+the frame a lossy link lost); a release never confirmed says the gripper's state is unknown;
 a failure to write the event log is reported (health, STATUSTEXT, MQTT) but does not stop the
 service from protecting the payload, nor from releasing it to a deliberate pull.
 """
