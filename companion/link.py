@@ -905,6 +905,7 @@ class Link:
         self._batch: list[tuple[float, Received]] = []
         self._sink_error: asyncio.Future[None] | None = None
         self._failure_raised = False  # join() has raised the link's failure
+        self._backoff = 0.5  # seconds before reopening a closed transport (doubles, to 10 s)
         self._wake = asyncio.Event()
         self.sent = 0
         self.send_failures = 0
@@ -990,7 +991,6 @@ class Link:
         return out
 
     async def _reader(self) -> None:
-        backoff = 0.5
         while True:
             transport = self.transport
             try:
@@ -1003,16 +1003,15 @@ class Link:
                     raise
                 self._notice("transport_closed", {"reason": str(exc)})
                 self.connected = False
-                await self._reopen(backoff)
-                backoff = min(backoff * 2, 10.0)
-                continue
-            backoff = 0.5
+                await self._reopen(self._backoff)
+                self._backoff = min(self._backoff * 2, 10.0)
 
     async def _read_stream(self, transport: Transport) -> None:
         """Read chunks until the transport closes (TransportClosed), one task wake-up each."""
         loop = asyncio.get_running_loop()
         while True:
             data = await transport.recv()
+            self._backoff = 0.5  # bytes came: the next reconnection starts from a short wait
             now = loop.time()
             self._ingest(now, data, getattr(transport, "last_from", None))
             self._flush()

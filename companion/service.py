@@ -664,6 +664,8 @@ class Service:
                 unknown = True
                 self.emit("command", {"what": "release in progress, not yet confirmed: asking again",
                                       "attempt": attempt, **out.describe()}, severity="warning")
+                if out.result is CommandResult.TEMPORARILY_REJECTED:
+                    await asyncio.sleep(0.25)  # still moving: give it a moment before asking again
                 continue
             unknown |= out.result is CommandResult.TIMED_OUT
             self.emit("error", {"what": "release failed", "attempt": attempt, **out.describe()},
