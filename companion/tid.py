@@ -228,6 +228,17 @@ class FeatureFilter:
             y += v
         return y
 
+    def _state_vector(self) -> Array:
+        """The biquad states stacked, input by input, section by section, two each."""
+        return np.array([z for st in self.state for sec in st for z in sec], dtype=np.float64)
+
+    def _set_state_vector(self, vec: Array) -> None:
+        k = 0
+        for st in self.state:
+            for sec in st:
+                sec[0], sec[1] = float(vec[k]), float(vec[k + 1])
+                k += 2
+
     def run(self, x: Array) -> Array:
         """Array form: ``x`` has shape (n_samples, n_inputs); the state carries over.
 
@@ -241,16 +252,13 @@ class FeatureFilter:
         if x.ndim != 2 or x.shape[1] != self.n_inputs:
             raise ValueError(f"expected shape (n, {self.n_inputs}), got {x.shape}")
         n = x.shape[0]
+        if n == 0:
+            return np.zeros(0)
         if n <= BLOCK and self.sos:
             if self._map is None:
                 self._map = _BlockMap(self)
-            s = np.array([z for st in self.state for sec in st for z in sec])
-            y, s = self._map.run(s, x)
-            k = 0
-            for st in self.state:
-                for sec in st:
-                    sec[0], sec[1] = float(s[k]), float(s[k + 1])
-                    k += 2
+            y, s = self._map.run(self._state_vector(), x)
+            self._set_state_vector(s)
             return y
         y = np.zeros(n)
         for j, sos in enumerate(self.sos):
@@ -277,37 +285,23 @@ class _BlockMap:
     """
 
     def __init__(self, f: FeatureFilter) -> None:
-        sizes = [2 * s.shape[0] for s in f.sos]
-        k, m = sum(sizes), len(f.sos)
+        saved = f._state_vector()
+        k, m = saved.shape[0], f.n_inputs
         a, b = np.zeros((k, k)), np.zeros((k, m))
         c, d = np.zeros(k), np.zeros(m)
 
-        def one_step(state: list[list[list[float]]], u: list[float]) -> tuple[float, list[float]]:
-            saved = f.state
-            f.state = state
-            try:
-                y = f.step(u)
-                return y, [z for st in f.state for sec in st for z in sec]
-            finally:
-                f.state = saved
+        def one_step(state: Array, u: list[float]) -> tuple[float, Array]:
+            f._set_state_vector(state)
+            y = f.step(u)
+            return y, f._state_vector()
 
-        def unpack(vec: Array) -> list[list[list[float]]]:
-            out, i = [], 0
-            for n2 in sizes:
-                out.append([[float(vec[i + 2 * q]), float(vec[i + 2 * q + 1])] for q in range(n2 // 2)])
-                i += n2
-            return out
-
-        for i in range(k):
-            e = np.zeros(k)
-            e[i] = 1.0
-            c[i], col = one_step(unpack(e), [0.0] * m)
-            a[:, i] = col
-        for j in range(m):
-            u = [0.0] * m
-            u[j] = 1.0
-            d[j], col = one_step(unpack(np.zeros(k)), u)
-            b[:, j] = col
+        try:
+            for i in range(k):
+                c[i], a[:, i] = one_step(np.eye(k)[i], [0.0] * m)
+            for j in range(m):
+                d[j], b[:, j] = one_step(np.zeros(k), [float(q == j) for q in range(m)])
+        finally:
+            f._set_state_vector(saved)
         n = BLOCK
         powers = [np.eye(k)]
         for _ in range(n):
@@ -321,12 +315,13 @@ class _BlockMap:
         self.ab = ab
 
     def run(self, s: Array, u: Array) -> tuple[Array, Array]:
+        """(outputs, next state) for the ``1 ≤ n ≤ BLOCK`` input rows ``u`` from state ``s``."""
         n = u.shape[0]
         y = self.obs[:n] @ s
         s_next = self.powers[n] @ s
         for j in range(u.shape[1]):
             y += self.toeplitz[:n, :n, j] @ u[:, j]
-            s_next += self.ab[n - 1::-1, :, j].T @ u[:, j] if n else 0.0
+            s_next += self.ab[n - 1::-1, :, j].T @ u[:, j]
         return y, s_next
 
 
