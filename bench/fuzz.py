@@ -275,11 +275,11 @@ def _chunks(rng: random.Random, data: bytes,
     return out
 
 
-def fuzz_parser(seconds: float, seed: int = 1, *, repro: int | None = None) -> Tally:
+def fuzz_parser(seconds: float, seed: int = 1, *, repro: int | None = None, at_least: int = 1) -> Tally:
     """Arbitrary and mutated bytes into :class:`companion.link.Parser` (see the module doc)."""
     tally = Tally("parser")
     started = time.perf_counter()
-    for i, it_seed in _seeds(seed, seconds, repro, started):
+    for i, it_seed in _seeds(seed, seconds, repro, started, at_least):
         rng = random.Random(it_seed)
         frames = _valid_frames(rng, rng.randrange(1, 40))
         pieces: list[bytes] = []
@@ -503,12 +503,13 @@ def _aligner_notes(tally: Tally, path: DetectionPath) -> None:
         tally.notes[f"aligner {k}"] += getattr(st, k)
 
 
-def fuzz_path(seconds: float, seed: int = 1, *, repro: int | None = None, scenario: str = "hover") -> Tally:
+def fuzz_path(seconds: float, seed: int = 1, *, repro: int | None = None, scenario: str = "hover",
+              at_least: int = 1) -> Tally:
     """A mutated hover through the detection path (see the module doc). ``scenario`` other
     than hover is for the control: a pull must be detected."""
     tally = Tally("path" if scenario == "hover" else f"path ({scenario} control)")
     started = time.perf_counter()
-    for i, it_seed in _seeds(seed, seconds, repro, started):
+    for i, it_seed in _seeds(seed, seconds, repro, started, at_least):
         rng = random.Random(it_seed)
         msgs = _hover(rng.choice(HOVER_SEEDS), scenario)
         mutated: list[Message | _Foreign] = list(msgs)
@@ -534,11 +535,11 @@ def fuzz_path(seconds: float, seed: int = 1, *, repro: int | None = None, scenar
     return tally
 
 
-def fuzz_bytes(seconds: float, seed: int = 1, *, repro: int | None = None) -> Tally:
+def fuzz_bytes(seconds: float, seed: int = 1, *, repro: int | None = None, at_least: int = 1) -> Tally:
     """A mutated hover, encoded, corrupted, parsed and detected on (see the module doc)."""
     tally = Tally("bytes")
     started = time.perf_counter()
-    for _i, it_seed in _seeds(seed, seconds, repro, started):
+    for _i, it_seed in _seeds(seed, seconds, repro, started, at_least):
         rng = random.Random(it_seed)
         msgs, done = _mutate_messages(rng, _hover(rng.choice(HOVER_SEEDS)), wire=True)
         enc = {1: link.Encoder(1, 1)}
@@ -583,13 +584,15 @@ def fuzz_bytes(seconds: float, seed: int = 1, *, repro: int | None = None) -> Ta
 # ------------------------------------------------------------------------------ running
 
 
-def _seeds(seed: int, seconds: float, repro: int | None, started: float) -> Iterator[tuple[int, int]]:
-    """(iteration, seed) until ``seconds`` have passed (at least one), or just ``repro``."""
+def _seeds(seed: int, seconds: float, repro: int | None, started: float,
+           at_least: int = 1) -> Iterator[tuple[int, int]]:
+    """(iteration, seed) until ``seconds`` have passed and ``at_least`` iterations are done, or
+    just ``repro``: the tests ask for a number, so that a slow machine runs longer, not less."""
     if repro is not None:
         yield 0, repro
         return
     i = 0
-    while i == 0 or time.perf_counter() - started < seconds:
+    while i < max(1, at_least) or time.perf_counter() - started < seconds:
         yield i, seed * 1_000_003 + i
         i += 1
 

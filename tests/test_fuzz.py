@@ -16,6 +16,7 @@ from companion.messages import HighresImu, LocalPositionNed, Received
 
 ROOT = Path(__file__).resolve().parent.parent
 SEED = 20261214  # fixed: each iteration is then the same from run to run, only their number varies
+# (at least the number each test asks for, however slow the machine: it then takes longer)
 
 
 def _load() -> ModuleType:
@@ -36,7 +37,7 @@ def report(t: object) -> None:
 
 
 def test_parser_takes_any_bytes_and_keeps_its_counts() -> None:
-    t = fuzz.fuzz_parser(3.0, SEED)
+    t = fuzz.fuzz_parser(3.0, SEED, at_least=50)
     report(t)
     assert t.exceptions == 0 and t.violations == 0, t.failures
     assert t.iterations >= 50 and t.notes["corrupt frames"] > 0 and t.notes["unknown ids"] > 0
@@ -45,7 +46,7 @@ def test_parser_takes_any_bytes_and_keeps_its_counts() -> None:
 
 
 def test_a_mutated_hover_never_gives_a_detection() -> None:
-    t = fuzz.fuzz_path(5.0, SEED)
+    t = fuzz.fuzz_path(5.0, SEED, at_least=3)
     report(t)
     assert t.exceptions == 0, t.failures
     assert t.detections == 0, t.failures
@@ -53,7 +54,7 @@ def test_a_mutated_hover_never_gives_a_detection() -> None:
 
 
 def test_a_corrupted_link_never_gives_a_detection() -> None:
-    t = fuzz.fuzz_bytes(4.0, SEED)
+    t = fuzz.fuzz_bytes(4.0, SEED, at_least=2)
     report(t)
     assert t.exceptions == 0, t.failures
     assert t.detections == 0, t.failures
