@@ -136,6 +136,11 @@ DEGRADED = {"lost": 0.05, "garbled": 0.01, "disordered": 0.05}
 fraction of the frames sent that were lost, the fraction of the bytes received that were not
 part of a valid frame (corrupt frames and garbage), and the fraction of the frames that came
 twice or out of order."""
+SLOW_FRACTION = 0.5
+"""A stream measured below this fraction of the rate asked for is *slow*: asked for again (the
+request or its ACK may have been lost; MAVLink's ACK does not say which stream it answers), and
+a required one keeps the service from releasing (a detector fed telemetry at a tenth of its rate
+sees an interpolated, lagging signal, not the one it was trained on). Loss of 30 % still passes."""
 _QUALITY_MIN_FRAMES = 50  # fewer frames in a window than this: too few to judge
 
 
@@ -897,7 +902,8 @@ class Link:
         self._pending: dict[int, asyncio.Future[CommandAck]] = {}
         self._locks: dict[int, asyncio.Lock] = {}
         self._task: asyncio.Task[None] | None = None
-        self._window: dict[int, list[float]] = {s.msg_id: [] for s in config.streams}
+        # arrival times of each stream's messages over the last rate_span_s (the measured rate)
+        self._window: dict[int, deque[float]] = {s.msg_id: deque() for s in config.streams}
         self._other_senders: set[tuple[int, int, object]] = set()  # (system, component, address)
         self._peer: object = None  # UDP: the bound autopilot's address (None: not known yet, or lost)
         self.tap: list[bytes] | None = None
@@ -1094,8 +1100,11 @@ class Link:
         if not self.connected:
             self.connected = True
             self._wake.set()  # ask for the streams now, not at the next check
-            self._notice("restored" if self.heartbeat is not None else "bound",
-                         {"system_id": rx.system_id, "component_id": rx.component_id})
+            detail: dict[str, object] = {"system_id": rx.system_id, "component_id": rx.component_id}
+            granted = getattr(self.transport, "receive_buffer", 0)
+            if granted:  # a UDP socket: what the kernel gave (net.core.rmem_max caps it)
+                detail["receive_buffer"] = granted
+            self._notice("restored" if self.heartbeat is not None else "bound", detail)
         if isinstance(m, Heartbeat):
             self.heartbeat, self.heartbeat_mono = m, now
         elif isinstance(m, CommandAck):
@@ -1254,7 +1263,7 @@ class Link:
     async def request_stream(self, s: StreamRequest) -> CommandOutcome:
         """Ask for one stream at its rate (MAV_CMD_SET_MESSAGE_INTERVAL, interval in µs)."""
         h = self.streams.setdefault(s.msg_id, StreamHealth(s))
-        self._window.setdefault(s.msg_id, [])
+        self._window.setdefault(s.msg_id, deque())
         h.requests += 1
         h.requested_mono = asyncio.get_running_loop().time()
         interval = 1e6 / s.rate_hz if s.rate_hz > 0 else -1.0
@@ -1262,28 +1271,50 @@ class Link:
         self._notice("rate_requested", {"stream": s.name, "rate_hz": s.rate_hz, **out.describe()})
         return out
 
+    @property
+    def rate_span_s(self) -> float:
+        """The window over which a stream's rate is measured: at least 2 s."""
+        return max(2.0, 2 * self.config.stream_check_s)
+
+    def rate_hz(self, msg_id: int) -> float:
+        """A stream's rate now: its messages over the last :attr:`rate_span_s` (0 for a stream
+        not asked for). Also kept in its :class:`StreamHealth` for the reports."""
+        w = self._window.get(msg_id)
+        if w is None:
+            return 0.0
+        span = self.rate_span_s
+        old = asyncio.get_running_loop().time() - span
+        while w and w[0] < old:
+            w.popleft()
+        rate = len(w) / span
+        self.streams[msg_id].rate_hz = rate
+        return rate
+
+    def slow_streams(self, fraction: float = SLOW_FRACTION) -> list[StreamHealth]:
+        """The required streams arriving at less than ``fraction`` of the rate asked for, measured
+        now (the link asks for them again; the service releases nothing meanwhile)."""
+        return [h for msg_id, h in self.streams.items()
+                if h.request.required and h.request.rate_hz > 0
+                and self.rate_hz(msg_id) < fraction * h.request.rate_hz]
+
     async def _watch(self) -> None:
         cfg = self.config
         loop = asyncio.get_running_loop()
-        span = max(2.0, 2 * cfg.stream_check_s)
         while True:
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(cfg.stream_check_s):
                     await self._wake.wait()
             self._wake.clear()
             now = loop.time()
-            for msg_id, h in self.streams.items():
-                w = self._window[msg_id]
-                while w and w[0] < now - span:
-                    w.pop(0)
-                h.rate_hz = len(w) / span
+            for msg_id in self.streams:
+                self.rate_hz(msg_id)
             if self.target is None or not self.connected:
                 continue
             asks = []
             for msg_id, h in self.streams.items():
                 s = h.request
                 judged = h.requested_mono is not None and now - h.requested_mono > cfg.stream_grace_s
-                if h.requested_mono is None or (judged and h.rate_hz < 0.5 * s.rate_hz):
+                if h.requested_mono is None or (judged and h.rate_hz < SLOW_FRACTION * s.rate_hz):
                     asks.append(s)
                 silent = h.last_mono is None or now - h.last_mono > cfg.stream_missing_s
                 if judged and silent and not h.missing and h.requests >= 2:

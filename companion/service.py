@@ -21,9 +21,11 @@ States, each change an event::
 Safety gate, checked at the detection, before any command: armed; in a mode the profile
 allows; above its minimum height; hovering when the interaction began (speed and tilt inside
 the profile's limits for its settle time, at the detection's onset: a pull itself moves the
-vehicle); every required stream fresh, and a HEARTBEAT within 3.5 s (the armed state and the
-mode are its); the link up; detection enabled; the payload held. A
-failed check is an event naming it, and nothing is sent.
+vehicle); every required stream fresh and at least half the rate asked for (a lost request
+leaves a stream at the autopilot's default rate, where the detector would see an interpolated,
+lagging signal), and a HEARTBEAT within 3.5 s (the armed state and the mode are its); the link
+up; detection enabled; the payload held. A failed check is an event naming it, and nothing is
+sent. The same telemetry checks keep the service from becoming ready.
 
 Choices (documented, not accidental): a hold that the autopilot does not acknowledge aborts the
 handover (no release without a hold); a release that fails is retried ``release_attempts``
@@ -104,6 +106,7 @@ REQUIRED_STREAMS = {MSG_ID_ATTITUDE: "ATTITUDE", MSG_ID_LOCAL_POSITION_NED: "LOC
                     MSG_ID_HIGHRES_IMU: "HIGHRES_IMU"}
 MAV_FRAME_LOCAL_NED = 1
 ONSET_LOOKBACK_S = 1.5
+FIRST_HEALTH_S = 5.0  # telemetry unhealthy since start this long: said (the health event)
 HEARTBEAT_STALE_S = 3.5  # three 1 Hz heartbeats missed: armed and mode are no longer known
 _POSITION_ONLY = 0b0000_1101_1111_1000  # SET_POSITION_TARGET type_mask: use x, y, z (and yaw)
 _SEVERITIES = {"debug": MAV_SEVERITY_INFO, "info": MAV_SEVERITY_INFO, "notice": MAV_SEVERITY_NOTICE,
@@ -452,6 +455,7 @@ class Service:
                 failed.append(f"{name} stale")
         if not self._heartbeat_fresh(now):
             failed.append("HEARTBEAT stale (armed and mode unknown)")
+        failed += [_slow(h) for h in self.link.slow_streams()]
         if f is not None:
             hovering, _ = self._hovering_at(f.onset_us)
             if not hovering:
@@ -460,11 +464,23 @@ class Service:
             failed.append("detection disabled")
         return failed
 
-    def _telemetry_healthy(self) -> bool:
+    def _telemetry_problems(self) -> list[str]:
+        """Why the telemetry cannot carry a release now (empty: healthy): what
+        :meth:`_telemetry_stale` says, and every required stream slower than half the rate
+        asked for (:data:`~companion.link.SLOW_FRACTION`: a lost request or ACK, or an autopilot
+        port that cannot send that much)."""
+        return self._telemetry_stale() + [_slow(h) for h in self.link.slow_streams()]
+
+    def _telemetry_stale(self) -> list[str]:
+        """The link down, the HEARTBEAT stale, a required stream silent for a second: what the
+        vehicle's state is then not known from."""
         now = asyncio.get_running_loop().time()
-        return self.link.connected and self._heartbeat_fresh(now) and all(
-            (t := self.vehicle.last.get(i)) is not None and now - t <= max(self.config.stale_s, 1.0)
-            for i in REQUIRED_STREAMS)
+        if not self.link.connected:
+            return ["link down"]
+        out = [] if self._heartbeat_fresh(now) else ["HEARTBEAT stale"]
+        silent = max(self.config.stale_s, 1.0)
+        return out + [f"{name} stale" for i, name in REQUIRED_STREAMS.items()
+                      if (t := self.vehicle.last.get(i)) is None or now - t > silent]
 
     def _heartbeat_fresh(self, now: float) -> bool:
         # the other streams may go on while the HEARTBEAT stops (a router's filter, a stream
@@ -479,18 +495,23 @@ class Service:
         watchdog = self.notifier.watchdog_interval_s
         last_dog = last_status = 0.0
         healthy_before: bool | None = None
+        start = loop.time()
         while True:
             await asyncio.sleep(0.05)
             now = loop.time()
             self._advance()
-            healthy = self._telemetry_healthy()
-            if healthy != healthy_before:
-                if healthy_before is not None or healthy:
-                    self.emit("health", {"telemetry": "healthy" if healthy else "unhealthy",
-                                         "release": "enabled" if healthy else "disabled",
-                                         **self._stream_report()},
-                              severity="notice" if healthy else "warning",
-                              text="telemetry healthy" if healthy else "telemetry lost: no release")
+            problems = self._telemetry_problems()
+            healthy = not problems
+            # unhealthy at start is said only when it lasts: the streams start slow, at the
+            # autopilot's default rates, until the requests for them are answered
+            if healthy != healthy_before and (
+                    healthy_before is not None or healthy or now - start >= FIRST_HEALTH_S):
+                self.emit("health", {"telemetry": "healthy" if healthy else "unhealthy",
+                                     "release": "enabled" if healthy else "disabled",
+                                     "problems": problems, **self._stream_report()},
+                          severity="notice" if healthy else "warning",
+                          text="telemetry healthy" if healthy else
+                          f"telemetry: {', '.join(problems)}: no release")
                 healthy_before = healthy
             if watchdog is not None and now - last_dog >= watchdog / 2:
                 self.notifier.watchdog()
@@ -520,10 +541,14 @@ class Service:
                       text="autopilot rebooted")
             if self.state == "ready":
                 self._set_state("hover_settling", "autopilot rebooted")
-        if not self._telemetry_healthy():
+        stale = self._telemetry_stale()
+        if stale:
             if self.state == "ready":
-                self._set_state("hover_settling", "telemetry stale")
+                self._set_state("hover_settling", "telemetry: " + ", ".join(stale))
             return
+        slow = [_slow(h) for h in self.link.slow_streams()]
+        if self.state == "ready" and slow:
+            self._set_state("hover_settling", "telemetry: " + ", ".join(slow))
         if self.state == "ready" and not self.path.hovering:
             self._set_state("hover_settling", "hover references lost")
         airborne = v.armed and v.height_m >= s.min_height_m
@@ -536,7 +561,7 @@ class Service:
         settled = bool(v.history) and v.history[-1][1]
         if self.state == "airborne":
             self._set_state("hover_settling", "airborne")
-        if self.state == "hover_settling" and settled and self.path.hovering:
+        if self.state == "hover_settling" and settled and self.path.hovering and not slow:
             self._set_state("ready", "hovering, payload held" + ("" if self.enabled else
                                                                  ", detection disabled"))
 
@@ -772,6 +797,10 @@ def _hold_mode(flavour: vehicle.Flavour, method: str) -> str:
     if flavour == "px4":
         return "AUTO.LOITER"
     return {"guided": "GUIDED", "brake": "BRAKE"}.get(method, "LOITER")
+
+
+def _slow(h: StreamHealth) -> str:
+    return f"{h.request.name} at {h.rate_hz:.0f} Hz, under half the {h.request.rate_hz:g} Hz asked"
 
 
 def _tilt_deg(a: Attitude) -> float:

@@ -33,7 +33,8 @@ from typing import Any, Generic, Literal, Protocol, TypeVar
 
 from companion.errors import LinkError, TransportClosed
 
-__all__ = ["Datagram", "Endpoint", "Transport", "UdpTransport", "open_transport", "parse_connection", "pipe"]
+__all__ = ["UDP_RECEIVE_BUFFER", "Datagram", "Endpoint", "Transport", "UdpTransport", "open_transport",
+           "parse_connection", "pipe"]
 
 T = TypeVar("T")
 Kind = Literal["udpin", "udpout", "tcp", "tcpin", "serial"]
@@ -156,6 +157,13 @@ class _Queue(Generic[T]):
 
 
 _DRAIN = 256  # datagrams read per wake-up at most (the loop then serves the others)
+UDP_RECEIVE_BUFFER = 1 << 21
+"""SO_RCVBUF asked for a UDP socket, bytes: room for a few seconds of telemetry while the
+process is held up (start-up, a slow core, a garbage collection), where Linux's default
+(net.core.rmem_default, 208 KiB, about a fifth of a second of small datagrams at these rates)
+drops them. Linux doubles the value for its bookkeeping and caps it at net.core.rmem_max (also
+208 KiB on a stock Raspberry Pi OS: docs/deployment.md raises it); what was granted is
+:attr:`UdpTransport.receive_buffer`."""
 
 Datagram = tuple[bytes, Any]
 """(payload, the sender's address)."""
@@ -185,6 +193,7 @@ class UdpTransport:
         self.sink: Callable[[list[Datagram]], None] | None = None
         self._closed = asyncio.Event()
         self._buf = bytearray(_READ)  # a UDP datagram is at most 65,507 bytes over IPv4
+        self.receive_buffer = 0  # the socket's SO_RCVBUF once open, bytes (see UDP_RECEIVE_BUFFER)
         self._view = memoryview(self._buf)
 
     @property
@@ -213,6 +222,9 @@ class UdpTransport:
             sock = socket.socket(family, socket.SOCK_DGRAM)
             try:
                 sock.setblocking(False)
+                with contextlib.suppress(OSError):  # a platform without it keeps its default
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER)
+                self.receive_buffer = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
                 sock.bind(local)
             except OSError:
                 sock.close()

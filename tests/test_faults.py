@@ -16,12 +16,14 @@ seed 0 with ``count=2`` over 22 s, 6.0 and 13.2 s in."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import socket
 import struct
 from collections.abc import Awaitable, Callable, Coroutine
 from pathlib import Path
 from typing import Any
 
+import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 from test_service import BASE, HEXA, RELEASES, Flight, fly, released
 
@@ -30,6 +32,7 @@ from companion.messages import (
     MAV_CMD_DO_GRIPPER,
     MAV_CMD_DO_SET_MODE,
     MAV_CMD_DO_SET_SERVO,
+    MSG_ID_ATTITUDE,
     MSG_ID_HEARTBEAT,
     MSG_ID_HIGHRES_IMU,
     Attitude,
@@ -87,14 +90,23 @@ def ran_through(name: str, f: Flight) -> None:
 def released_after_the_pull(name: str, f: Flight, within_s: float = 4.0) -> float:
     """The payload was released, acknowledged after the pull began and within ``within_s`` of
     it (generous: flights share two busy cores); the pull-to-ACK time."""
-    assert released(f), (f"{name}: not released; states {f.service.history}; "
-                         + "; ".join(f"{e['kind']} {e['detail']}" for e in f.events
-                                     if e["kind"] in ("detection", "gate", "ack", "error", "health")))
+    assert released(f), f"{name}: not released; {story(f)}"
     acks = f.final_acks(MAV_CMD_DO_GRIPPER) + f.final_acks(MAV_CMD_DO_SET_SERVO)
     assert acks, f"{name}: no accepted release"
     latency = acks[0][0] - f.pull_start_monotonic()
     assert 0.0 < latency <= within_s, f"{name}: released {latency:.2f} s after the pull began"
     return latency
+
+
+def story(f: Flight) -> str:
+    """What happened, for a failure's message: each event (seconds from the pull's start, its
+    kind and detail), what the aligner counted, the detectors' last P, the fake's faults and rates."""
+    pull = f.pull_start_monotonic()
+    lines = [f"{e['mono_s'] - pull:+.2f} s {e['kind']} {e['detail']}" for e in f.events]
+    path = f.service.path
+    lines.append(f"aligner {path.pipeline.aligner.stats}; hovering {path.hovering}; last P {path.last_p}")
+    lines.append(f"fake: faults {f.fake.fault_stats}; intervals {f.fake.intervals}")
+    return "\n".join(lines)
 
 
 def nothing_released(name: str, f: Flight) -> None:
@@ -107,12 +119,17 @@ async def _ready(svc: Service) -> None:
         await asyncio.sleep(0.05)
 
 
-def faults_end(after_ready_s: float) -> During:
+def faults_end(after_ready_s: float, latest_s: float | None = None) -> During:
     """Let the faults the fake started with go on until ``after_ready_s`` after the service is
-    first ready, then end them."""
+    first ready, or ``latest_s`` after the flight began if that comes first, then end them."""
     async def during(fake: FakeAutopilot, svc: Service) -> None:
-        await _ready(svc)
-        await asyncio.sleep(after_ready_s)
+        async def ready_and_after() -> None:
+            await _ready(svc)
+            await asyncio.sleep(after_ready_s)
+
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(latest_s):
+                await ready_and_after()
         fake.set_faults(Faults())
 
     return during
@@ -279,12 +296,14 @@ def released_and_clean(fake: FakeAutopilot, s: Service) -> bool:
 def test_when_the_faults_end_the_link_is_clean_again_and_a_later_pull_is_released(tmp_path: Path) -> None:
     everything = Faults(loss=0.3, incoming=True, corrupt=0.03, garbage=0.05, duplicate=0.05, reorder=0.05,
                         delay_ms=10, spike=0.01, spike_ms=300, seed=8)
-    # seed 4 over 22 s: the pull comes 16.3 s in; the faults end 1 s after ready (3 to 7 s in). The
-    # streams asked for while they lasted may still be at the autopilot's default rates (a lost
-    # SET_MESSAGE_INTERVAL or ACK): they are asked again, every few seconds
+    # seed 4 over 22 s: the pull comes 16.3 s in; the faults end 1 s after ready (3 to 7 s in), 9 s
+    # in at the latest: 30 % lost both ways can keep the service from ready that long. The streams
+    # asked for while they lasted may still be at the autopilot's default rates (a lost
+    # SET_MESSAGE_INTERVAL or ACK): they are asked again, every few seconds, and the service is
+    # not ready until they come at half their rate at least
     f = flights({
         name: flight(tmp_path, air, "sdp", 4, duration_s=22.0, serve={"faults": everything},
-                     during=faults_end(1.0), stop_when=released_and_clean)
+                     during=faults_end(1.0, latest_s=9.0), stop_when=released_and_clean)
         for name, air in (("PX4", BASE), ("ArduPilot", HEXA))
     })
     for name, fl in f.items():
@@ -340,6 +359,43 @@ def test_one_stream_stopping_disables_release_until_it_comes_back(tmp_path: Path
     assert "HEARTBEAT stale (armed and mode unknown)" in seen[MSG_ID_HEARTBEAT]
     holds = f["HEARTBEAT"].commands(MAV_CMD_DO_SET_MODE)
     assert holds and all(t > seen[f"{MSG_ID_HEARTBEAT} back"] for t, _ in holds)
+
+
+# -- a stream slower than asked --------------------------------------------------------------------
+
+
+def test_a_stream_slower_than_asked_keeps_the_release_disabled_and_says_which(tmp_path: Path) -> None:
+    """An autopilot port without the bandwidth for ATTITUDE at 250 Hz: it accepts the request
+    and sends 20 Hz. The detector would see a tilt interpolated over 50 ms steps, not the signal it
+    was trained on: no ready, no release, the reason said. Once the port keeps up, ready again."""
+    def capped(until_s: float | None) -> During:
+        async def during(fake: FakeAutopilot, svc: Service) -> None:
+            fake.cap_stream(MSG_ID_ATTITUDE, 20.0)
+            if until_s is not None:
+                await asyncio.sleep(until_s)
+                fake.cap_stream(MSG_ID_ATTITUDE, None)
+
+        return during
+
+    # seed 4 over 14 s: the pull comes 9.2 s in; the cap lifted 4 s in
+    f = flights({
+        "capped": flight(tmp_path, BASE, "sdp", 4, duration_s=14.0, during=capped(None)),
+        "cap lifted": flight(tmp_path, BASE, "sdp", 4, duration_s=14.0, during=capped(4.0), stop_when=opened),
+    })
+    slow = f["capped"]
+    assert slow.events[-1]["kind"] == "stopped" and "ready" not in slow.service.history, \
+        f"capped: {slow.service.history}"
+    nothing_released("capped", slow)
+    health = slow.kinds("health")
+    assert [e["detail"]["telemetry"] for e in health] == ["unhealthy"], health
+    assert health[0]["detail"]["problems"] == ["ATTITUDE at 20 Hz, under half the 250 Hz asked"], health
+    assert health[0]["detail"]["streams"]["ATTITUDE"]["rate_hz"] == pytest.approx(20.0, abs=3.0)
+    # the link asked again (the request or its ACK may have been lost), every few seconds
+    asked = [d for d in notices(slow, "rate_requested") if d["stream"] == "ATTITUDE"]
+    assert len(asked) >= 3, asked
+    lifted = f["cap lifted"]
+    ran_through("cap lifted", lifted)
+    released_after_the_pull("cap lifted", lifted)
 
 
 # -- a second sender -------------------------------------------------------------------------------

@@ -4,7 +4,9 @@ autopilot speaking real MAVLink bytes (in memory, and over real UDP sockets)."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hashlib
+import socket
 from collections.abc import Awaitable, Callable
 from pathlib import Path
 
@@ -37,7 +39,7 @@ from companion.messages import (
     Message,
     Received,
 )
-from companion.transport import Transport, open_transport, pipe
+from companion.transport import UDP_RECEIVE_BUFFER, Transport, open_transport, pipe
 
 HB = Heartbeat(13, MAV_AUTOPILOT_ARDUPILOTMEGA, 0x89, 5, 4)
 FAST = dict(command_timeout_s=0.15, command_retries=2, in_progress_timeout_s=0.8, stream_check_s=0.2,
@@ -290,6 +292,66 @@ def test_over_real_udp_sockets() -> None:
             await listen.close()
 
     asyncio.run(main())
+
+
+def _rmem_max() -> int | None:
+    try:
+        return int(Path("/proc/sys/net/core/rmem_max").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def test_a_burst_sent_while_the_process_is_held_up_is_not_dropped_by_the_kernel() -> None:
+    """Half a second of telemetry (500 datagrams) arrives while the event loop is held up (a
+    start-up, a garbage collection, a busy core): the socket's receive buffer keeps all of it,
+    where Linux's default (208 KiB) keeps about a fifth of that."""
+    rmem_max = _rmem_max()
+    if rmem_max is None or rmem_max < UDP_RECEIVE_BUFFER:
+        pytest.skip(f"net.core.rmem_max is {rmem_max}: the kernel caps the buffer asked for")
+
+    async def main() -> None:
+        listen = await open_transport("udpin:127.0.0.1:0")
+        port = listen.local_address[1]  # type: ignore[attr-defined]
+        assert listen.receive_buffer >= UDP_RECEIVE_BUFFER  # type: ignore[attr-defined]
+        frame = Encoder(1, 1).encode(Attitude(1, 0, 0, 0, 0, 0, 0))
+        n = 500
+        try:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                for _ in range(n):  # the loop does not run meanwhile: nothing is read
+                    s.sendto(frame, ("127.0.0.1", port))
+            got = 0
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(5):
+                    while got < n:
+                        assert await listen.recv() == frame
+                        got += 1
+            assert got == n, f"{got} of {n} datagrams read: the kernel dropped the others"
+        finally:
+            await listen.close()
+
+    asyncio.run(main())
+
+
+def test_a_stream_under_half_its_rate_is_slow_until_it_comes_at_its_rate() -> None:
+    streams = (StreamRequest(30, "ATTITUDE", 100.0),
+               StreamRequest(36, "SERVO_OUTPUT_RAW", 50.0, required=False))
+
+    async def body(link: Link, peer: Peer) -> None:
+        await peer.send(HB)
+        await _until(lambda: link.connected)
+
+        async def attitude_at(hz: float, seconds: float) -> None:
+            for i in range(int(hz * seconds)):
+                await peer.send(HB if i % 20 == 0 else Attitude(i, 0, 0, 0, 0, 0, 0))
+                await asyncio.sleep(1 / hz)
+
+        await attitude_at(20, 2.5)  # a fifth of the rate asked for
+        assert [h.request.name for h in link.slow_streams()] == ["ATTITUDE"]  # the optional one is not
+        assert link.rate_hz(30) == pytest.approx(20, abs=6)
+        await attitude_at(100, 2.5)  # (sleep's granularity: a little under 100 Hz)
+        assert link.slow_streams() == []
+
+    asyncio.run(_with_link(body, streams=streams))
 
 
 def test_a_listener_gets_each_udp_wake_up_at_once_and_its_error_stops_the_link() -> None:

@@ -463,6 +463,7 @@ class FakeAutopilot:
         self._cut_until = 0.0
         self._stopped: set[int] = set()
         self._requested: dict[int, int] = {}  # msg id → interval µs (-1: off) asked for
+        self._caps: dict[int, int] = {}  # msg id → the shortest interval µs sent (cap_stream)
         self._next_due: dict[int, int] = {}  # msg id → script µs of the next sample to send
         self._last_sample: dict[int, Message] = {}
         self._target: SetPositionTargetLocalNed | None = None  # reflected in POSITION_TARGET_LOCAL_NED
@@ -481,7 +482,7 @@ class FakeAutopilot:
     @property
     def intervals(self) -> dict[int, int]:
         """Message id → interval (µs) in force: the request or the default, capped at the
-        simulated rate; -1 when not sent. HEARTBEAT (0) is always 1 s."""
+        simulated rate and at :meth:`cap_stream`'s; -1 when not sent. HEARTBEAT (0) is always 1 s."""
         out = {MSG_ID_HEARTBEAT: 1_000_000}
         for msg_id, sim_hz in self._sim_hz.items():
             asked = self._interval_us(msg_id)
@@ -533,6 +534,19 @@ class FakeAutopilot:
         self._requested.clear()
         self._next_due.clear()
         self._record("state", "stream rates reset to defaults")
+
+    def cap_stream(self, msg_id: int, hz: float | None) -> None:
+        """Send one stream at ``hz`` at most whatever is asked (None: no cap), as an autopilot
+        whose telemetry port has no bandwidth left does: SET_MESSAGE_INTERVAL is still accepted."""
+        self._check_stream(msg_id)
+        if hz is None:
+            self._caps.pop(msg_id, None)
+        elif _is_real(hz) and 0.0 < hz <= 10_000.0:
+            self._caps[msg_id] = round(1e6 / hz)
+        else:
+            raise ValueError(f"cap_stream({msg_id}, {hz!r}): expected a rate from 0 to 10000 Hz, or None")
+        self._next_due.pop(msg_id, None)
+        self._record("link", f"stream {msg_id} " + ("uncapped" if hz is None else f"capped at {hz:g} Hz"))
 
     def stop_stream(self, msg_id: int) -> None:
         """Stop sending one stream (HEARTBEAT included) while the others go on."""
@@ -1029,9 +1043,11 @@ class FakeAutopilot:
 
     def _interval_us(self, msg_id: int) -> int:
         if msg_id in self._requested:
-            return self._requested[msg_id]
-        hz = DEFAULT_RATES_HZ[self.flavour][msg_id]
-        return round(1e6 / hz) if hz > 0.0 else -1
+            us = self._requested[msg_id]
+        else:
+            hz = DEFAULT_RATES_HZ[self.flavour][msg_id]
+            us = round(1e6 / hz) if hz > 0.0 else -1
+        return us if us < 0 else max(us, self._caps.get(msg_id, 0))
 
     def _check_stream(self, msg_id: int) -> None:
         if msg_id != MSG_ID_HEARTBEAT and msg_id not in self._sim_hz:
