@@ -48,11 +48,11 @@ from typing import Any, Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import signal
 
 from companion.errors import ProfileError
 from companion.loopmodel import Poly, impedance
 from companion.profile import Loop, Profile
+from companion.sos import bilinear_zpk, sosfilt_zi, zpk2sos
 
 Variant = Literal["eq14", "eq15", "eq17", "full", "none"]
 VARIANTS: tuple[Variant, ...] = get_args(Variant)
@@ -213,7 +213,7 @@ class FeatureFilter:
         self.state = []
         for j, s in enumerate(self.sos):
             x = 0.0 if x0 is None else float(x0[j])
-            zi = signal.sosfilt_zi(s) * x if x != 0.0 else np.zeros((s.shape[0], 2))
+            zi = sosfilt_zi(s) * x if x != 0.0 else np.zeros((s.shape[0], 2))
             self.state.append([[float(a), float(b)] for a, b in zi])
 
     def step(self, x: Sequence[float]) -> float:
@@ -244,9 +244,9 @@ class FeatureFilter:
 
         Blocks of up to :data:`BLOCK` samples (what the live service pulls: 10–50 at a time)
         run as one linear map of the state and the inputs (:class:`_BlockMap`): a few small
-        matrix products instead of one ``sosfilt`` call per input, which costs 40 µs of
-        argument checking whatever the length. Longer blocks (a log replayed) use ``sosfilt``.
-        Both give the recursion's values to rounding (~1e-13 relative).
+        matrix products instead of one ``scipy.signal.sosfilt`` call per input, which costs
+        40 µs of argument checking whatever the length. Longer blocks (a log replayed) run
+        :data:`BLOCK` samples at a time. The recursion's values to rounding (~1e-13 relative).
         """
         x = np.asarray(x, dtype=np.float64)
         if x.ndim != 2 or x.shape[1] != self.n_inputs:
@@ -254,22 +254,23 @@ class FeatureFilter:
         n = x.shape[0]
         if n == 0:
             return np.zeros(0)
-        if n <= BLOCK and self.sos:
-            if self._map is None:
-                self._map = _BlockMap(self)
-            y, s = self._map.run(self._state_vector(), x)
-            self._set_state_vector(s)
-            return y
-        y = np.zeros(n)
-        for j, sos in enumerate(self.sos):
-            yj, zf = signal.sosfilt(sos, x[:, j], zi=np.asarray(self.state[j]))
-            y += yj
-            self.state[j] = [[float(a), float(b)] for a, b in zf]
+        if not self.sos:
+            return np.zeros(n)
+        if self._map is None:
+            self._map = _BlockMap(self)
+        s = self._state_vector()
+        if n <= BLOCK:
+            y, s = self._map.run(s, x)
+        else:
+            y = np.empty(n)
+            for i in range(0, n, BLOCK):
+                y[i:i + BLOCK], s = self._map.run(s, x[i:i + BLOCK])
+        self._set_state_vector(s)
         return y
 
 
 BLOCK = 64
-"""The longest block :meth:`FeatureFilter.run` maps in one step (longer ones: ``sosfilt``)."""
+"""The longest block :meth:`FeatureFilter.run` maps in one step (longer ones: in pieces)."""
 
 
 class _BlockMap:
@@ -347,8 +348,8 @@ def realise(h: TransferFunction, n_inputs: int, rate_hz: float) -> FeatureFilter
             continue
         zeros = np.roots(part) if part.size > 1 else np.array([])
         gain = float(part[0] / h.den[0])
-        zd, pd, kd = signal.bilinear_zpk(zeros, poles, gain, fs=rate_hz)
-        sos.append(signal.zpk2sos(zd, pd, kd) if order else np.array([[kd, 0, 0, 1.0, 0, 0]]))
+        zd, pd, kd = bilinear_zpk(zeros, poles, gain, fs=rate_hz)
+        sos.append(zpk2sos(zd, pd, kd) if order else np.array([[kd, 0, 0, 1.0, 0, 0]]))
     identity = len(h.num) == len(h.den) and bool(np.allclose(h.num, h.den, rtol=1e-12, atol=0.0))
     return FeatureFilter(sos, identity=identity)
 

@@ -527,13 +527,15 @@ _SERVICE = ("companion.service", "companion.runcli", "companion.mqtt", "companio
             "companion.interaction")
 
 
-def test_runtime_path_does_not_import_torch() -> None:
+def test_runtime_path_does_not_import_torch_nor_scipy_signal() -> None:
     code = (f"import {', '.join(_RUNTIME)}\n"
             "import importlib, importlib.util, sys\n"
             f"for m in {_SERVICE!r}:\n"
             "    if importlib.util.find_spec(m):\n"
             "        importlib.import_module(m)\n"
-            "assert 'torch' not in sys.modules, 'torch was imported'\n")
+            "assert 'torch' not in sys.modules, 'torch was imported'\n"
+            # nor scipy.signal: 2.3 s of start-up and 70 MB on a slow core (companion/sos.py)
+            "assert 'scipy.signal' not in sys.modules, 'scipy.signal was imported'\n")
     r = _run(sys.executable, "-c", code)
     assert r.returncode == 0, r.stderr
 

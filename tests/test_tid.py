@@ -242,3 +242,35 @@ def test_product_path_maps_a_hexa_pull_onto_the_base_better_than_no_transform() 
         raw_err = np.sqrt(np.mean((got.physical["e_z"][j][w] - base_ez) ** 2))
         ratios.append(tid_err / raw_err)
     assert max(ratios) < 0.3, ratios
+
+
+def test_the_numpy_filter_design_is_scipys_to_the_bit(monkeypatch: pytest.MonkeyPatch) -> None:
+    """companion.sos (so that `companion run` need not import scipy.signal) designs the very
+    filters scipy does: random stable poles and zeros, real and in conjugate pairs, orders 1-9,
+    and every filter of every airframe's transform."""
+    from companion import sos, tid
+
+    rng = np.random.default_rng(20261218)
+
+    def roots(pairs: int, reals: int) -> np.ndarray:  # type: ignore[type-arg]
+        c = -np.abs(rng.normal(size=pairs)) * 30 + 1j * rng.normal(size=pairs) * 30
+        return np.concatenate([c, c.conj(), -np.abs(rng.normal(size=reals)) * 30]).astype(complex)
+
+    for _ in range(500):
+        pairs, reals = int(rng.integers(0, 4)), int(rng.integers(0, 4))
+        p = roots(pairs, reals) if pairs + reals else roots(0, 1)
+        z = roots(int(rng.integers(0, pairs + 1)), int(rng.integers(0, reals + 1)))
+        k = float(rng.normal())
+        ours, theirs = sos.bilinear_zpk(z, p, k, 1000.0), signal.bilinear_zpk(z, p, k, fs=1000.0)
+        assert all(np.array_equal(a, b) for a, b in zip(ours, theirs, strict=True))
+        sections = sos.zpk2sos(*ours)
+        assert np.array_equal(sections, signal.zpk2sos(*theirs))
+        assert np.array_equal(sos.sosfilt_zi(sections), signal.sosfilt_zi(sections))
+    airframes = [load_profile(p) for p in sorted(AIRFRAMES.glob("*.yaml")) if p.name != "TEMPLATE.yaml"]
+    ours_built = [TidTransform(air, BASE, 1000.0).filters for air in airframes]
+    monkeypatch.setattr(tid, "bilinear_zpk", lambda z, p, k, fs: signal.bilinear_zpk(z, p, k, fs=fs))
+    monkeypatch.setattr(tid, "zpk2sos", signal.zpk2sos)
+    for air, ours_filters in zip(airframes, ours_built, strict=True):
+        for name, theirs_filter in TidTransform(air, BASE, 1000.0).filters.items():
+            for a, b in zip(ours_filters[name].sos, theirs_filter.sos, strict=True):
+                assert np.array_equal(a, b), f"{air.name} {name}"
