@@ -1290,12 +1290,12 @@ class Link:
         self.streams[msg_id].rate_hz = rate
         return rate
 
-    def slow_streams(self, fraction: float = SLOW_FRACTION) -> list[StreamHealth]:
-        """The required streams arriving at less than ``fraction`` of the rate asked for, measured
-        now (the link asks for them again; the service releases nothing meanwhile)."""
+    def slow_streams(self) -> list[StreamHealth]:
+        """The required streams arriving at less than :data:`SLOW_FRACTION` of the rate asked
+        for, measured now (the link asks for them again; the service releases nothing meanwhile)."""
         return [h for msg_id, h in self.streams.items()
                 if h.request.required and h.request.rate_hz > 0
-                and self.rate_hz(msg_id) < fraction * h.request.rate_hz]
+                and self.rate_hz(msg_id) < SLOW_FRACTION * h.request.rate_hz]
 
     async def _watch(self) -> None:
         cfg = self.config

@@ -455,7 +455,7 @@ class Service:
                 failed.append(f"{name} stale")
         if not self._heartbeat_fresh(now):
             failed.append("HEARTBEAT stale (armed and mode unknown)")
-        failed += [_slow(h) for h in self.link.slow_streams()]
+        failed += self._telemetry_slow()
         if f is not None:
             hovering, _ = self._hovering_at(f.onset_us)
             if not hovering:
@@ -469,7 +469,12 @@ class Service:
         :meth:`_telemetry_stale` says, and every required stream slower than half the rate
         asked for (:data:`~companion.link.SLOW_FRACTION`: a lost request or ACK, or an autopilot
         port that cannot send that much)."""
-        return self._telemetry_stale() + [_slow(h) for h in self.link.slow_streams()]
+        return self._telemetry_stale() + self._telemetry_slow()
+
+    def _telemetry_slow(self) -> list[str]:
+        """Each required stream under half its requested rate, with both rates."""
+        return [f"{h.request.name} at {h.rate_hz:.0f} Hz, under half the {h.request.rate_hz:g} Hz asked"
+                for h in self.link.slow_streams()]
 
     def _telemetry_stale(self) -> list[str]:
         """The link down, the HEARTBEAT stale, a required stream silent for a second: what the
@@ -546,7 +551,7 @@ class Service:
             if self.state == "ready":
                 self._set_state("hover_settling", "telemetry: " + ", ".join(stale))
             return
-        slow = [_slow(h) for h in self.link.slow_streams()]
+        slow = self._telemetry_slow()
         if self.state == "ready" and slow:
             self._set_state("hover_settling", "telemetry: " + ", ".join(slow))
         if self.state == "ready" and not self.path.hovering:
@@ -797,10 +802,6 @@ def _hold_mode(flavour: vehicle.Flavour, method: str) -> str:
     if flavour == "px4":
         return "AUTO.LOITER"
     return {"guided": "GUIDED", "brake": "BRAKE"}.get(method, "LOITER")
-
-
-def _slow(h: StreamHealth) -> str:
-    return f"{h.request.name} at {h.rate_hz:.0f} Hz, under half the {h.request.rate_hz:g} Hz asked"
 
 
 def _tilt_deg(a: Attitude) -> float:
