@@ -7,11 +7,13 @@ Already covered in tests/test_service.py, and not repeated here: the link cut an
 autopilot reboot, a denied hold, a gripper that reports failure, the other flavour, MAVLink 2
 signing against an unsigned intruder claiming to be the autopilot.
 
-Each test flies its scenarios side by side in one event loop, in real time, three at a time: more
-than that, and the loop no longer reads the datagrams as fast as they come (asyncio reads one per
-socket per turn), so the kernel drops them and the flights suffer a loss of their own. Seeds with
-a pull late in the flight: ``sdp`` seed 4 over 14 s pulls 9.2 s in; seed 16 over 24 s, 5.7 s in;
-seed 0 with ``count=2`` over 22 s, 6.0 and 13.2 s in."""
+Each test flies its scenarios side by side in one event loop, in real time, two at a time: three
+take 60-80 % of one slow core here (each flight is an autopilot, its simulator and a service), and
+on a slower or busier machine the loop would no longer read the datagrams as they come, so the
+flights would suffer a loss and a lag of their own. A failure's message says how late the loop
+woke and what the kernel dropped (:func:`story`). Seeds with a pull late in the flight: ``sdp``
+seed 4 over 14 s pulls 9.2 s in, over 22 s 16.3 s in; seed 16 over 24 s, 5.7 s in; seed 0 with
+``count=2`` over 22 s, 6.0 and 13.2 s in."""
 
 from __future__ import annotations
 
@@ -51,7 +53,7 @@ from companion.vehicle import custom_mode
 During = Callable[[FakeAutopilot, Service], Awaitable[None]]
 
 
-SIDE_BY_SIDE = 3
+SIDE_BY_SIDE = 2
 
 
 def flights(cases: dict[str, Callable[[], Coroutine[Any, Any, Flight]]]) -> dict[str, Flight]:
@@ -84,7 +86,7 @@ def ran_through(name: str, f: Flight) -> None:
     """The service ran to the end of the flight (a crash would have raised out of ``fly``) and
     became ready."""
     assert f.events[-1]["kind"] == "stopped", f"{name}: no stopped event last"
-    assert "ready" in f.service.history, f"{name}: never ready ({f.service.history})"
+    assert "ready" in f.service.history, f"{name}: never ready ({f.service.history}); {story(f)}"
 
 
 def released_after_the_pull(name: str, f: Flight, within_s: float = 4.0) -> float:
@@ -106,6 +108,11 @@ def story(f: Flight) -> str:
     path = f.service.path
     lines.append(f"aligner {path.pipeline.aligner.stats}; hovering {path.hovering}; last P {path.last_p}")
     lines.append(f"fake: faults {f.fake.fault_stats}; intervals {f.fake.intervals}")
+    lines.append(f"kernel dropped {f.kernel_drops} datagrams at the service's socket")
+    lag = sorted(f.loop_lag_s)
+    if lag:
+        lines.append(f"event loop late by p50 {lag[len(lag) // 2] * 1e3:.1f} ms, "
+                     f"p99 {lag[int(len(lag) * 0.99)] * 1e3:.1f} ms, max {lag[-1] * 1e3:.0f} ms")
     return "\n".join(lines)
 
 
@@ -142,7 +149,7 @@ def test_packet_loss_of_1_10_and_30_percent(tmp_path: Path) -> None:
     f = flights({
         "1%": flight(tmp_path, BASE, "sdp", 1, serve={"faults": Faults(loss=0.01, seed=3)}, stop_when=opened),
         "10%": flight(tmp_path, BASE, "sdp", 1, serve={"faults": Faults(loss=0.1, seed=3)}, stop_when=opened),
-        "30% both ways": flight(tmp_path, HEXA, "sdp", 4, duration_s=14.0,
+        "30% both ways": flight(tmp_path, HEXA, "sdp", 4, duration_s=22.0,
                                 serve={"faults": Faults(loss=0.3, incoming=True, seed=4)}, stop_when=opened),
     })
     for name, fl in f.items():

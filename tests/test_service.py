@@ -42,6 +42,8 @@ class Flight:
     fake: FakeAutopilot
     service: Service
     events: list[dict[str, Any]] = field(default_factory=list)
+    loop_lag_s: list[float] = field(default_factory=list)  # how late each 20 ms tick of the loop woke
+    kernel_drops: int | None = None  # datagrams the kernel dropped at the service's socket (Linux)
 
     def kinds(self, kind: str) -> list[dict[str, Any]]:
         return [e for e in self.events if e["kind"] == kind]
@@ -84,6 +86,8 @@ async def fly(tmp: Path, airframe: Profile, scenario: str, seed: int, *, models:
     svc_task = asyncio.create_task(svc.run(), name="service")
     fake_task = asyncio.create_task(fake.run(), name="fake")
     extra = asyncio.create_task(during(fake, svc)) if during is not None else None
+    lag: list[float] = []
+    ticks = asyncio.create_task(_loop_lag(lag))
     try:
         async with asyncio.timeout(duration_s + 30):
             while not fake_task.done():
@@ -92,16 +96,41 @@ async def fly(tmp: Path, airframe: Profile, scenario: str, seed: int, *, models:
                 await asyncio.sleep(0.05)
             await asyncio.sleep(0.3)  # the last ACKs and events
     finally:
-        for task in (extra, fake_task, svc_task):
+        for task in (extra, fake_task, svc_task, ticks):
             if task is not None:
                 task.cancel()
-        for task in (extra, fake_task, svc_task):
+        for task in (extra, fake_task, svc_task, ticks):
             if task is not None:
                 with contextlib.suppress(asyncio.CancelledError):
                     await task
+        drops = udp_drops(port)
         await fake_end.close()
         await listen.close()
-    return Flight(fake, svc, read_events(events_dir))
+    return Flight(fake, svc, read_events(events_dir), lag, drops)
+
+
+def udp_drops(port: int) -> int | None:
+    """The datagrams the kernel dropped at the UDP socket bound to ``port`` on this host, for
+    want of room in its receive buffer (``/proc/net/udp``'s last column; None off Linux)."""
+    try:
+        lines = Path("/proc/net/udp").read_text().splitlines()[1:]
+    except OSError:
+        return None
+    for line in lines:
+        cols = line.split()
+        if int(cols[1].rsplit(":", 1)[1], 16) == port:
+            return int(cols[-1])
+    return None
+
+
+async def _loop_lag(out: list[float]) -> None:
+    """How late the event loop wakes a 20 ms sleep, each time: a loop that cannot keep up with the
+    flights on it (a slow or busy machine) reads the datagrams late, and a failure should say so."""
+    loop = asyncio.get_running_loop()
+    while True:
+        t = loop.time()
+        await asyncio.sleep(0.02)
+        out.append(loop.time() - t - 0.02)
 
 
 def released(f: Flight) -> bool:
