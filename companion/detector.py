@@ -79,6 +79,9 @@ class Steps:
         if n == 0:
             return out
         finite = np.all(np.isfinite(x), axis=1)
+        if finite.all():  # one complete run, the usual case: no run boundaries to find
+            seg = self._blocks(time_us, x)
+            return out if seg is None else [seg]
         edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
         for a, b in zip(edges[::2], edges[1::2], strict=True):
             if a > 0:

@@ -151,8 +151,14 @@ def to_tid(transform: TidTransform, phys: Mapping[str, Array], refs: features.Re
         if spec.hover_baseline:
             x = x.copy()
             x[:, 0] -= base
-        y = np.full(x.shape[0], np.nan)
         finite = np.all(np.isfinite(x), axis=1)
+        if x.shape[0] and finite.all():  # one finite run, the usual case: no boundaries to find
+            if not armed.get(name, False):
+                transform.restart(name, [float(x[0, 0])])
+            armed[name] = True
+            tid[name] = transform.run(name, x) + base
+            continue
+        y = np.full(x.shape[0], np.nan)
         # contiguous finite runs; a run that starts after NaNs restarts the filter
         edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
         for a, b in zip(edges[::2], edges[1::2], strict=True):

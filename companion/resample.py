@@ -280,27 +280,24 @@ class Aligner:
         k1 = math.floor(ready_until / self.period_us + 1e-9)  # last tick index
         if k1 < k0:
             return []
-        index = self._valid_ticks(k0, k1)
+        arrays = {s: np.fromiter(self._t[s], dtype=np.float64, count=len(self._t[s])) for s in REQUIRED}
+        index = self._valid_ticks(k0, k1, arrays)
         ticks = np.asarray(index * self.period_us, dtype=np.float64)
         valid = np.ones(ticks.shape[0], dtype=bool)
         fields: dict[str, Array] = {}
+        max_gap = self.config.max_gap_s * 1e6
         for s in REQUIRED:
-            ts = np.fromiter(self._t[s], dtype=np.float64, count=len(self._t[s]))
-            vs = np.asarray(self._v[s], dtype=np.float64)
-            idx = np.searchsorted(ts, ticks, side="left")  # ts[idx-1] < tick <= ts[idx]
-            hi = np.clip(idx, 0, len(ts) - 1)
-            lo = np.clip(idx - 1, 0, len(ts) - 1)
-            exact = ts[hi] == ticks
-            span = ts[hi] - ts[lo]
-            valid &= exact | ((idx > 0) & (span <= self.config.max_gap_s * 1e6))
-            angles = list(_ANGLES.get(s, ()))
+            ts = arrays[s]
+            rows = np.asarray(self._v[s], dtype=np.float64).T  # (fields, samples)
+            angles = _ANGLES.get(s)
             if angles:
-                vs[:, angles] = np.unwrap(vs[:, angles], axis=0)
+                rows = np.concatenate([_unwrap(rows[:len(angles)]), rows[len(angles):]])
+            cols, ok = _interp(ticks, ts, rows, max_gap)
+            valid &= ok
             for j, name in enumerate(STREAM_FIELDS[s]):
-                col = np.interp(ticks, ts, vs[:, j])
-                if j in _ANGLES.get(s, ()) and j == 2:
-                    col = (col + np.pi) % (2 * np.pi) - np.pi
-                fields[name] = col
+                fields[name] = cols[j]
+            if angles:  # yaw back into [-pi, pi); roll and pitch never leave it
+                fields[STREAM_FIELDS[s][2]] = (cols[2] + np.pi) % (2 * np.pi) - np.pi
         for s in OPTIONAL:
             names = STREAM_FIELDS[s]
             if not self._t[s]:
@@ -319,19 +316,28 @@ class Aligner:
         self._emitted_until = k1 * self.period_us
         self._trim(self._emitted_until)
         # a batch also breaks where ticks were skipped (a gap between them)
-        breaks = np.concatenate([index[:1] > k0, np.diff(index) > 1])
+        if index.shape[0] == k1 - k0 + 1:  # none skipped
+            breaks = np.zeros(index.shape[0], dtype=bool)
+        else:
+            breaks = np.concatenate([index[:1] > k0, np.diff(index) > 1])
         return self._split(ticks, fields, valid, breaks)
 
-    def _valid_ticks(self, k0: int, k1: int) -> NDArray[np.int64]:
-        """Tick indices in [k0, k1] outside every gap of a required stream; gaps reported.
+    def _valid_ticks(self, k0: int, k1: int, arrays: dict[str, Array]) -> NDArray[np.int64]:
+        """Tick indices in [k0, k1] outside every gap of a required stream (``arrays``: each
+        one's sample times); gaps reported.
 
         Built without allocating the ticks inside a gap, however long the outage was.
         """
         max_gap = self.config.max_gap_s * 1e6
         gaps: list[tuple[float, float, str]] = []
         for s in REQUIRED:
-            ts = np.fromiter(self._t[s], dtype=np.float64, count=len(self._t[s]))
-            for i in np.flatnonzero(np.diff(ts) > max_gap):
+            ts = arrays[s]
+            if ts.shape[0] < 2:
+                continue
+            steps = ts[1:] - ts[:-1]
+            if steps.max() <= max_gap:
+                continue  # no gap: the usual case, without building the list
+            for i in np.flatnonzero(steps > max_gap):
                 a, b = float(ts[i]), float(ts[i + 1])
                 if b > k0 * self.period_us:
                     gaps.append((a, b, s))
@@ -351,6 +357,8 @@ class Aligner:
                 lo = max(lo, kb)
         if lo <= k1:
             keep.append((lo, k1))
+        if len(keep) == 1:
+            return np.arange(keep[0][0], keep[0][1] + 1, dtype=np.int64)
         parts = [np.arange(x, y + 1, dtype=np.int64) for x, y in keep if y >= x]
         return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
 
@@ -360,6 +368,11 @@ class Aligner:
         out: list[AlignedBatch] = []
         if ticks.shape[0] == 0:
             self._segment_start = True
+            return out
+        if valid.all() and not breaks.any():  # one run: the usual case, without slicing
+            out.append(AlignedBatch(ticks, fields, self._segment_start))
+            self._segment_start = False
+            self.stats.ticks += int(ticks.shape[0])
             return out
         starts = valid & (np.concatenate([[True], ~valid[:-1]]) | breaks)
         edges = np.flatnonzero(starts)
@@ -392,6 +405,42 @@ class Aligner:
                 out.extend(self.pull())
         out.extend(self.pull())
         return out
+
+
+def _unwrap(p: Array) -> Array:
+    """``np.unwrap(p, axis=1)`` (rows of angles in radians, period 2π), with the same arithmetic
+    (equal to the bit) and a tenth of its cost on the short rows a pull has."""
+    dd = p[:, 1:] - p[:, :-1]
+    if not (np.abs(dd) >= math.pi).any():
+        return p  # nothing to correct (np.unwrap would add zeros)
+    ddmod = np.mod(dd + math.pi, 2 * math.pi) - math.pi
+    np.copyto(ddmod, math.pi, where=(ddmod == -math.pi) & (dd > 0))
+    correct = ddmod - dd
+    np.copyto(correct, 0.0, where=np.abs(dd) < math.pi)
+    up = np.array(p, dtype=np.float64)
+    up[:, 1:] = p[:, 1:] + correct.cumsum(axis=1)
+    return up
+
+
+def _interp(x: Array, xp: Array, rows: Array, max_gap: float) -> tuple[Array, NDArray[np.bool_]]:
+    """Each row of ``rows`` (sampled at the increasing ``xp``) at ``x``, as ``np.interp`` gives
+    it row by row (the same arithmetic: equal to the bit), with one search for all rows; and
+    whether each ``x`` has a sample at it, or two around it at most ``max_gap`` apart."""
+    n = xp.shape[0]
+    j = np.searchsorted(xp, x, side="right") - 1  # xp[j] <= x < xp[j + 1]
+    jc = np.maximum(j, 0)
+    if n == 1:
+        return rows[:, jc], j >= 0
+    j0 = np.minimum(jc, n - 2)
+    x0 = xp[j0]
+    span = xp[j0 + 1] - x0
+    v0 = rows[:, j0]
+    inner = (rows[:, j0 + 1] - v0) / span * (x - x0) + v0
+    # np.interp: the sample itself at or beyond the ends and where x is a sample time
+    at = (xp[jc] == x) | (j < 0) | (x >= xp[-1])
+    cols = np.where(at, rows[:, jc], inner)
+    ok = (j >= 0) & (at | (span <= max_gap))
+    return cols, ok
 
 
 def _bisect(ts: deque[float], t: float) -> int:
