@@ -916,7 +916,8 @@ class Link:
         self.sent = 0
         self.send_failures = 0
         self.degraded = False  # see DEGRADED
-        self._quality: deque[tuple[float, ParserStats, int]] = deque()  # (mono, stats, bytes fed)
+        # (mono, parser stats, bytes fed, datagrams the kernel dropped at our socket or None)
+        self._quality: deque[tuple[float, ParserStats, int, int | None]] = deque()
 
     # -- lifecycle --------------------------------------------------------------------------
 
@@ -1335,11 +1336,13 @@ class Link:
         """Notice ``degraded`` when, over the last ``quality_window_s``, a fraction in
         :data:`DEGRADED` is reached; ``clean`` when each is below half of it again."""
         stats, fed = self.parser.stats, self.parser.bytes_fed
+        drops_of = getattr(self.transport, "kernel_drops", None)
+        drops = drops_of() if drops_of is not None else None
         window = self._quality
-        window.append((now, stats, fed))
+        window.append((now, stats, fed, drops))
         while len(window) > 1 and window[1][0] <= now - self.config.quality_window_s:
             window.popleft()
-        t0, then, fed0 = window[0]
+        t0, then, fed0, drops0 = window[0]
         frames = stats.frames - then.frames
         lost = stats.lost - then.lost
         garbage = stats.garbage_bytes - then.garbage_bytes
@@ -1353,8 +1356,11 @@ class Link:
         if bad == self.degraded:
             return
         self.degraded = not self.degraded
-        self._notice("degraded" if self.degraded else "clean",
-                     self._figures(now - t0, stats, then, fractions))
+        figures = self._figures(now - t0, stats, then, fractions)
+        if drops is not None and drops0 is not None:
+            # of the frames lost, those the kernel dropped here: the service read too slowly
+            figures["kernel_dropped"] = drops - drops0
+        self._notice("degraded" if self.degraded else "clean", figures)
 
     @staticmethod
     def _figures(span_s: float, stats: ParserStats, then: ParserStats,

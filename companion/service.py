@@ -611,7 +611,9 @@ class Service:
             text = {"lost": "link lost", "restored": "link restored",
                     "stream_missing": f"stream {n.detail.get('stream')} missing",
                     "degraded": f"link degraded: {n.detail.get('lost_pct')}% lost, "
-                                f"{n.detail.get('garbled_pct')}% garbled",
+                                f"{n.detail.get('garbled_pct')}% garbled" + (
+                                    f", {n.detail['kernel_dropped']} dropped here (read too slowly)"
+                                    if n.detail.get("kernel_dropped") else ""),
                     "clean": "link clean again"}.get(n.kind)
             self.emit("link", {"notice": n.kind, **n.detail}, severity=severity, text=text)
 

@@ -193,12 +193,34 @@ class UdpTransport:
         self.sink: Callable[[list[Datagram]], None] | None = None
         self._closed = asyncio.Event()
         self._buf = bytearray(_READ)  # a UDP datagram is at most 65,507 bytes over IPv4
+        self._inode: bytes | None = None  # the socket's, for kernel_drops
         self.receive_buffer = 0  # the socket's SO_RCVBUF once open, bytes (see UDP_RECEIVE_BUFFER)
         self._view = memoryview(self._buf)
 
     @property
     def dropped(self) -> int:
         return self._queue.dropped
+
+    def kernel_drops(self) -> int | None:
+        """Datagrams the kernel has dropped at this socket since it was opened, for want of
+        room in its receive buffer (the process read too slowly); None where not known.
+
+        Linux: the ``drops`` column of ``/proc/net/udp`` (``udp6``), matched by the socket's
+        inode. A drop is a frame lost *here*, not on the link; the link's sequence numbers count
+        it as lost all the same."""
+        if self._sock is None or self._inode is None:
+            return None
+        table = "/proc/net/udp6" if self._sock.family == socket.AF_INET6 else "/proc/net/udp"
+        try:
+            with open(table, "rb") as f:
+                rows = f.read().split(b"\n")[1:]
+        except OSError:
+            return None
+        for row in rows:
+            cols = row.split()
+            if len(cols) > 10 and cols[9] == self._inode:
+                return int(cols[-1])
+        return None
 
     @property
     def local_address(self) -> tuple[str, int]:
@@ -232,6 +254,7 @@ class UdpTransport:
         except OSError as exc:
             raise LinkError(f"connection {ep}: {exc.strerror or exc}") from exc
         self._sock = sock
+        self._inode = str(os.fstat(sock.fileno()).st_ino).encode()
         loop.add_reader(sock.fileno(), self._readable)
         return self
 

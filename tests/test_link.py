@@ -531,3 +531,59 @@ def test_udpin_answers_the_bound_autopilot_not_whoever_sent_last() -> None:
             await listen.close()
 
     asyncio.run(main())
+
+
+def test_datagrams_the_kernel_dropped_here_are_named_in_the_degraded_notice(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A burst while the service is held up, into a small receive buffer: the link is degraded
+    (the sequence numbers show frames lost), and the notice says how many of them this
+    machine's kernel dropped (the service read too slowly, not the radio's fault)."""
+    if not Path("/proc/net/udp").exists():
+        pytest.skip("no /proc/net/udp: the kernel's drops are not known here")
+    monkeypatch.setattr("companion.transport.UDP_RECEIVE_BUFFER", 4096)
+
+    async def main() -> None:
+        listen = await open_transport("udpin:127.0.0.1:0")
+        port = listen.local_address[1]  # type: ignore[attr-defined]
+        enc = Encoder(1, 1)
+        cfg = LinkConfig(f"udpin:127.0.0.1:{port}", **{**FAST, "quality_window_s": 1.0})  # type: ignore[arg-type]
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            async with Link(cfg, listen) as link:
+                s.sendto(enc.encode(HB), ("127.0.0.1", port))
+                await _until(lambda: link.connected)
+                before = listen.kernel_drops()  # type: ignore[attr-defined]
+                assert before == 0
+                for i in range(1000):  # the loop does not run meanwhile: nothing is read
+                    s.sendto(enc.encode(Attitude(i, 0, 0, 0, 0, 0, 0)), ("127.0.0.1", port))
+                dropped = listen.kernel_drops()  # type: ignore[attr-defined]
+                assert dropped > 500, f"the kernel dropped only {dropped} of 1000 into 4 KiB"
+                for i in range(40):  # then a clean stream, so the loss is judged
+                    s.sendto(enc.encode(Attitude(1000 + i, 0, 0, 0, 0, 0, 0)), ("127.0.0.1", port))
+                    await asyncio.sleep(0.01)
+                await _until(lambda: link.degraded, timeout=3.0)
+                notice = next(n for n in _drain(link) if n.kind == "degraded")
+                # the burst's drops, and any of the clean stream's while the buffer was still full
+                assert dropped <= notice.detail["kernel_dropped"] <= dropped + 40
+                assert notice.detail["lost_pct"] > 40
+
+        await listen.close()
+
+    asyncio.run(main())
+
+
+def test_a_transport_without_a_kernel_drop_count_leaves_it_out_of_the_notice() -> None:
+    async def body(link: Link, peer: Peer) -> None:
+        await peer.send(HB)
+        await _until(lambda: link.connected)
+        enc = peer.enc
+        for i in range(60):
+            if i % 3:  # a third lost, by sequence number
+                await peer.send(Attitude(i, 0, 0, 0, 0, 0, 0))
+            else:
+                enc.encode(Attitude(i, 0, 0, 0, 0, 0, 0))
+            await asyncio.sleep(0.01)
+        await _until(lambda: link.degraded, timeout=3.0)
+        notice = next(n for n in _drain(link) if n.kind == "degraded")
+        assert "kernel_dropped" not in notice.detail and notice.detail["lost_pct"] > 20
+
+    asyncio.run(_with_link(body, quality_window_s=1.0))
