@@ -288,16 +288,16 @@ class Aligner:
         max_gap = self.config.max_gap_s * 1e6
         for s in REQUIRED:
             ts = arrays[s]
-            rows = np.asarray(self._v[s], dtype=np.float64).T  # (fields, samples)
+            vs = np.asarray(self._v[s], dtype=np.float64)  # (samples, fields)
             angles = _ANGLES.get(s)
             if angles:
-                rows = np.concatenate([_unwrap(rows[:len(angles)]), rows[len(angles):]])
-            cols, ok = _interp(ticks, ts, rows, max_gap)
+                vs = np.concatenate([_unwrap(vs[:, :len(angles)]), vs[:, len(angles):]], axis=1)
+            cols, ok = _interp(ticks, ts, vs, max_gap)
             valid &= ok
             for j, name in enumerate(STREAM_FIELDS[s]):
-                fields[name] = cols[j]
+                fields[name] = cols[:, j]
             if angles:  # yaw back into [-pi, pi); roll and pitch never leave it
-                fields[STREAM_FIELDS[s][2]] = (cols[2] + np.pi) % (2 * np.pi) - np.pi
+                fields[STREAM_FIELDS[s][2]] = (cols[:, 2] + np.pi) % (2 * np.pi) - np.pi
         for s in OPTIONAL:
             names = STREAM_FIELDS[s]
             if not self._t[s]:
@@ -408,9 +408,9 @@ class Aligner:
 
 
 def _unwrap(p: Array) -> Array:
-    """``np.unwrap(p, axis=1)`` (rows of angles in radians, period 2π), with the same arithmetic
-    (equal to the bit) and a tenth of its cost on the short rows a pull has."""
-    dd = p[:, 1:] - p[:, :-1]
+    """``np.unwrap(p, axis=0)`` (columns of angles in radians, period 2π), with the same
+    arithmetic (equal to the bit) and a tenth of its cost on the short columns a pull has."""
+    dd = p[1:] - p[:-1]
     if not (np.abs(dd) >= math.pi).any():
         return p  # nothing to correct (np.unwrap would add zeros)
     ddmod = np.mod(dd + math.pi, 2 * math.pi) - math.pi
@@ -418,27 +418,28 @@ def _unwrap(p: Array) -> Array:
     correct = ddmod - dd
     np.copyto(correct, 0.0, where=np.abs(dd) < math.pi)
     up = np.array(p, dtype=np.float64)
-    up[:, 1:] = p[:, 1:] + correct.cumsum(axis=1)
+    up[1:] = p[1:] + correct.cumsum(axis=0)
     return up
 
 
-def _interp(x: Array, xp: Array, rows: Array, max_gap: float) -> tuple[Array, NDArray[np.bool_]]:
-    """Each row of ``rows`` (sampled at the increasing ``xp``) at ``x``, as ``np.interp`` gives
-    it row by row (the same arithmetic: equal to the bit), with one search for all rows; and
-    whether each ``x`` has a sample at it, or two around it at most ``max_gap`` apart."""
+def _interp(x: Array, xp: Array, fp: Array, max_gap: float) -> tuple[Array, NDArray[np.bool_]]:
+    """Each column of ``fp`` (rows sampled at the increasing ``xp``) at ``x``, as ``np.interp``
+    gives it column by column (the same arithmetic: equal to the bit), with one search and one
+    gather of whole rows for all columns; and whether each ``x`` has a sample at it, or two
+    around it at most ``max_gap`` apart. Returns (len(x), columns)."""
     n = xp.shape[0]
     j = np.searchsorted(xp, x, side="right") - 1  # xp[j] <= x < xp[j + 1]
     jc = np.maximum(j, 0)
     if n == 1:
-        return rows[:, jc], j >= 0
+        return fp[jc], j >= 0
     j0 = np.minimum(jc, n - 2)
     x0 = xp[j0]
     span = xp[j0 + 1] - x0
-    v0 = rows[:, j0]
-    inner = (rows[:, j0 + 1] - v0) / span * (x - x0) + v0
+    v0 = fp[j0]
+    inner = (fp[j0 + 1] - v0) / span[:, None] * (x - x0)[:, None] + v0
     # np.interp: the sample itself at or beyond the ends and where x is a sample time
     at = (xp[jc] == x) | (j < 0) | (x >= xp[-1])
-    cols = np.where(at, rows[:, jc], inner)
+    cols = np.where(at[:, None], fp[jc], inner)
     ok = (j >= 0) & (at | (span <= max_gap))
     return cols, ok
 

@@ -201,8 +201,21 @@ class FeatureFilter:
         self.identity = identity
         self._coef = [[tuple(float(c) for c in sec) for sec in s] for s in self.sos]
         self._map: _BlockMap | None = None
-        self.state: list[list[list[float]]] = []
+        self._lists: list[list[list[float]]] = []
+        self._vec: Array | None = None  # the state as the block map left it (the lists stale)
         self.reset()
+
+    @property
+    def state(self) -> list[list[list[float]]]:
+        """The biquad states, input by input, section by section: [z1, z2] each."""
+        if self._vec is not None:
+            vec, self._vec = self._vec, None
+            k = 0
+            for st in self._lists:
+                for sec in st:
+                    sec[0], sec[1] = float(vec[k]), float(vec[k + 1])
+                    k += 2
+        return self._lists
 
     @property
     def n_inputs(self) -> int:
@@ -210,11 +223,12 @@ class FeatureFilter:
 
     def reset(self, x0: Sequence[float] | None = None) -> None:
         """Zero state, or the steady state for inputs held constant at ``x0``."""
-        self.state = []
+        self._vec = None
+        self._lists = []
         for j, s in enumerate(self.sos):
             x = 0.0 if x0 is None else float(x0[j])
             zi = sosfilt_zi(s) * x if x != 0.0 else np.zeros((s.shape[0], 2))
-            self.state.append([[float(a), float(b)] for a, b in zi])
+            self._lists.append([[float(a), float(b)] for a, b in zi])
 
     def step(self, x: Sequence[float]) -> float:
         """One sample in (the feature and its measured derivatives), one sample out."""
@@ -229,15 +243,16 @@ class FeatureFilter:
         return y
 
     def _state_vector(self) -> Array:
-        """The biquad states stacked, input by input, section by section, two each."""
-        return np.array([z for st in self.state for sec in st for z in sec], dtype=np.float64)
+        """The biquad states stacked, input by input, section by section, two each (not to
+        be written to: it may be the filter's own)."""
+        if self._vec is not None:
+            return self._vec
+        return np.array([z for st in self._lists for sec in st for z in sec], dtype=np.float64)
 
     def _set_state_vector(self, vec: Array) -> None:
-        k = 0
-        for st in self.state:
-            for sec in st:
-                sec[0], sec[1] = float(vec[k]), float(vec[k + 1])
-                k += 2
+        """Take ``vec`` (as :meth:`_state_vector` stacks it, and not written to after) as the
+        state: kept as it is, put back in the lists only when :attr:`state` is read."""
+        self._vec = np.asarray(vec, dtype=np.float64)
 
     def run(self, x: Array) -> Array:
         """Array form: ``x`` has shape (n_samples, n_inputs); the state carries over.

@@ -208,7 +208,7 @@ def test_streams_on_different_clocks_are_reported_not_silently_empty() -> None:
 
 def test_the_one_search_interpolation_and_unwrap_are_numpys_to_the_bit() -> None:
     """The aligner's own interpolation (one search for a stream's six fields) and unwrap (a
-    tenth of np.unwrap's cost on a pull's short rows) give np.interp's and np.unwrap's values
+    tenth of np.unwrap's cost on a pull's short columns) give np.interp's and np.unwrap's values
     exactly: at sample times, between them, beyond both ends, across ±π and on it."""
     from companion.resample import _interp, _unwrap
 
@@ -216,18 +216,17 @@ def test_the_one_search_interpolation_and_unwrap_are_numpys_to_the_bit() -> None
     for trial in range(300):
         n = int(rng.integers(1, 40))
         xp = np.cumsum(rng.uniform(1.0, 3000.0, n)) + rng.uniform(0, 1e9)
-        rows = rng.normal(0.0, 3.0, (6, n))
-        rows[0] = np.cumsum(rng.normal(0.0, 2.5, n))  # big steps: many wraps
+        fp = rng.normal(0.0, 3.0, (n, 6))
+        fp[:, 0] = np.cumsum(rng.normal(0.0, 2.5, n))  # big steps: many wraps
         if trial % 5 == 0 and n > 1:
-            rows[1, 1] = rows[1, 0] + np.pi  # a step of exactly π, both ways
-            rows[2, 1] = rows[2, 0] - np.pi
+            fp[1, 1] = fp[0, 1] + np.pi  # a step of exactly π, both ways
+            fp[1, 2] = fp[0, 2] - np.pi
         x = np.sort(np.concatenate([rng.uniform(xp[0] - 500, xp[-1] + 500, 30),
                                     xp[rng.integers(0, n, 5)]]))
-        up = _unwrap(rows[:3])
-        assert np.array_equal(up, np.unwrap(rows[:3], axis=1)), trial
-        cols, ok = _interp(x, xp, rows, 2000.0)
+        assert np.array_equal(_unwrap(fp[:, :3]), np.unwrap(fp[:, :3], axis=0)), trial
+        cols, ok = _interp(x, xp, fp, 2000.0)
         for j in range(6):
-            assert np.array_equal(cols[j], np.interp(x, xp, rows[j])), (trial, j)
+            assert np.array_equal(cols[:, j], np.interp(x, xp, fp[:, j])), (trial, j)
         # a tick is usable at a sample, or between two samples at most 2 ms apart
         left = np.searchsorted(xp, x, side="left")
         hi, lo = np.minimum(left, n - 1), np.maximum(left - 1, 0)
