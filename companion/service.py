@@ -464,15 +464,11 @@ class Service:
             failed.append("detection disabled")
         return failed
 
-    def _telemetry_problems(self) -> list[str]:
-        """Why the telemetry cannot carry a release now (empty: healthy): what
-        :meth:`_telemetry_stale` says, and every required stream slower than half the rate
-        asked for (:data:`~companion.link.SLOW_FRACTION`: a lost request or ACK, or an autopilot
-        port that cannot send that much)."""
-        return self._telemetry_stale() + self._telemetry_slow()
-
     def _telemetry_slow(self) -> list[str]:
-        """Each required stream under half its requested rate, with both rates."""
+        """Each required stream under half its requested rate, with both rates
+        (:data:`~companion.link.SLOW_FRACTION`: a lost request or ACK, or an autopilot port
+        that cannot send that much). With :meth:`_telemetry_stale`: why the telemetry cannot
+        carry a release now."""
         return [f"{h.request.name} at {h.rate_hz:.0f} Hz, under half the {h.request.rate_hz:g} Hz asked"
                 for h in self.link.slow_streams()]
 
@@ -504,8 +500,9 @@ class Service:
         while True:
             await asyncio.sleep(0.05)
             now = loop.time()
-            self._advance()
-            problems = self._telemetry_problems()
+            stale, slow = self._telemetry_stale(), self._telemetry_slow()
+            self._advance(stale, slow)
+            problems = stale + slow
             healthy = not problems
             # unhealthy at start is said only when it lasts: the streams start slow, at the
             # autopilot's default rates, until the requests for them are answered
@@ -525,8 +522,9 @@ class Service:
                 last_status = now
                 self._publish_status(healthy)
 
-    def _advance(self) -> None:
-        """The state machine's transitions that time and telemetry make (not the handover)."""
+    def _advance(self, stale: list[str], slow: list[str]) -> None:
+        """The state machine's transitions that time and telemetry make (not the handover);
+        ``stale`` and ``slow``: what :meth:`_telemetry_stale` and :meth:`_telemetry_slow` say now."""
         v, s = self.vehicle, self.config.airframe.safety
         if self.state in ("detected", "holding", "releasing"):
             return  # the actions task owns these
@@ -546,12 +544,10 @@ class Service:
                       text="autopilot rebooted")
             if self.state == "ready":
                 self._set_state("hover_settling", "autopilot rebooted")
-        stale = self._telemetry_stale()
         if stale:
             if self.state == "ready":
                 self._set_state("hover_settling", "telemetry: " + ", ".join(stale))
             return
-        slow = self._telemetry_slow()
         if self.state == "ready" and slow:
             self._set_state("hover_settling", "telemetry: " + ", ".join(slow))
         if self.state == "ready" and not self.path.hovering:

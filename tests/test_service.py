@@ -103,24 +103,10 @@ async def fly(tmp: Path, airframe: Profile, scenario: str, seed: int, *, models:
             if task is not None:
                 with contextlib.suppress(asyncio.CancelledError):
                     await task
-        drops = udp_drops(port)
+        drops = listen.kernel_drops()  # type: ignore[attr-defined]
         await fake_end.close()
         await listen.close()
     return Flight(fake, svc, read_events(events_dir), lag, drops)
-
-
-def udp_drops(port: int) -> int | None:
-    """The datagrams the kernel dropped at the UDP socket bound to ``port`` on this host, for
-    want of room in its receive buffer (``/proc/net/udp``'s last column; None off Linux)."""
-    try:
-        lines = Path("/proc/net/udp").read_text().splitlines()[1:]
-    except OSError:
-        return None
-    for line in lines:
-        cols = line.split()
-        if int(cols[1].rsplit(":", 1)[1], 16) == port:
-            return int(cols[-1])
-    return None
 
 
 async def _loop_lag(out: list[float]) -> None:
