@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Collection
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,35 +57,60 @@ def yaw_output(batch: AlignedBatch, motors: Motors) -> Array:
     return out
 
 
-def compute(batch: AlignedBatch, refs: References, motors: Motors) -> dict[str, Array]:
-    """All physical features and the measured derivatives for one aligned batch."""
+def compute(batch: AlignedBatch, refs: References, motors: Motors,
+            names: Collection[str] | None = None) -> dict[str, Array]:
+    """The physical features and the measured derivatives for one aligned batch: all of them
+    (:data:`PHYSICAL` and :data:`DERIVATIVES`), or only ``names`` (what the loaded models
+    use: the live service computes no feature that no detector reads). Each one is computed
+    the same way whichever others are asked for."""
+    want = _OUTPUTS if names is None else names
+    unknown = [n for n in want if n not in _OUTPUTS]
+    if unknown:
+        raise ValueError(f"unknown features {unknown}; expected names from {list(_OUTPUTS)}")
     f = batch.fields
     roll, pitch, yaw = f["roll"], f["pitch"], f["yaw"]
-    a = inertial_acceleration_ned(f["xacc"], f["yacc"], f["zacc"], roll, pitch, yaw)
-    target_z, target_vz = f["target_z"], f["target_vz"]
-    z_ref = np.where(np.isfinite(target_z), target_z, refs.z_ned)
-    vz_ref = np.where(np.isfinite(target_vz), target_vz, 0.0)
-    p, q, r = f["rollspeed"], f["pitchspeed"], f["yawspeed"]
-    sf, cf, ct, tt = np.sin(roll), np.cos(roll), np.cos(pitch), np.tan(pitch)
-    out = {
-        "e_z": f["z"] - z_ref,
-        "e_z_rate": f["vz"] - vz_ref,
-        "e_z_acc": a[:, 2],
-        "acc_norm": np.linalg.norm(a, axis=1),
-        "tilt": tilt(roll, pitch),
-        "roll": roll,
-        "pitch": pitch,
-        "yaw": wrap_pi(yaw - refs.yaw) if math.isfinite(refs.yaw) else np.full(len(batch), np.nan),
+    out: dict[str, Array] = {}
+    if "e_z_acc" in want or "acc_norm" in want:
+        a = inertial_acceleration_ned(f["xacc"], f["yacc"], f["zacc"], roll, pitch, yaw)
+        if "e_z_acc" in want:
+            out["e_z_acc"] = a[:, 2]
+        if "acc_norm" in want:
+            out["acc_norm"] = np.linalg.norm(a, axis=1)
+    if "e_z" in want:
+        target_z = f["target_z"]
+        out["e_z"] = f["z"] - np.where(np.isfinite(target_z), target_z, refs.z_ned)
+    if "e_z_rate" in want:
+        target_vz = f["target_vz"]
+        out["e_z_rate"] = f["vz"] - np.where(np.isfinite(target_vz), target_vz, 0.0)
+    if "tilt" in want:
+        out["tilt"] = tilt(roll, pitch)
+    if "roll" in want:
+        out["roll"] = roll
+    if "pitch" in want:
+        out["pitch"] = pitch
+    if "yaw" in want:
+        out["yaw"] = wrap_pi(yaw - refs.yaw) if math.isfinite(refs.yaw) else np.full(len(batch), np.nan)
+    if "roll_rate" in want or "pitch_rate" in want or "yaw_rate" in want:
         # Euler angle rates from body rates (ZYX)
-        "roll_rate": p + (q * sf + r * cf) * tt,
-        "pitch_rate": q * cf - r * sf,
-        "yaw_rate": (q * sf + r * cf) / ct,
-        "xacc": f["xacc"],
-        "yacc": f["yacc"],
-        "zacc": f["zacc"],
-        "yaw_out": yaw_output(batch, motors) - refs.yaw_out,
-    }
-    return {k: np.asarray(v, dtype=np.float64) for k, v in out.items()}
+        p, q, r = f["rollspeed"], f["pitchspeed"], f["yawspeed"]
+        sf, cf = np.sin(roll), np.cos(roll)
+        if "roll_rate" in want:
+            out["roll_rate"] = p + (q * sf + r * cf) * np.tan(pitch)
+        if "pitch_rate" in want:
+            out["pitch_rate"] = q * cf - r * sf
+        if "yaw_rate" in want:
+            out["yaw_rate"] = (q * sf + r * cf) / np.cos(pitch)
+    for name in ("xacc", "yacc", "zacc"):
+        if name in want:
+            out[name] = f[name]
+    if "yaw_out" in want:
+        out["yaw_out"] = yaw_output(batch, motors) - refs.yaw_out
+    return {k: np.asarray(out[k], dtype=np.float64) for k in _OUTPUTS if k in out}
+
+
+_OUTPUTS = ("e_z", "e_z_rate", "e_z_acc", "acc_norm", "tilt", "roll", "pitch", "yaw", "roll_rate",
+            "pitch_rate", "yaw_rate", "xacc", "yacc", "zacc", "yaw_out")
+"""Every name :func:`compute` gives, in its order (the physical features and derivatives)."""
 
 
 class HoverLatch:

@@ -12,7 +12,7 @@ I/O.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -96,7 +96,8 @@ class DetectionPath:
     with the same transform variants (:class:`ModelError` otherwise).
     """
 
-    def __init__(self, airframe: Profile, base: Profile, models: Sequence[Model]) -> None:
+    def __init__(self, airframe: Profile, base: Profile, models: Sequence[Model], *,
+                 extra_features: Iterable[str] = ()) -> None:
         if not models:
             raise ValueError("DetectionPath needs at least one model")
         first = models[0].card
@@ -113,8 +114,15 @@ class DetectionPath:
             raise ModelError(models[-1].path, f"two models for the same ISP ({', '.join(isps)}); "
                                               "expected one per ISP")
         self.airframe, self.base, self.models = airframe, base, tuple(models)
+        # only the TID features the models read (and ``extra_features``, e.g. for a plot):
+        # every other feature's arithmetic and filter would be computed for nothing
+        wanted = {f for m in models for f in m.card.features} | set(extra_features)
+        if unknown := sorted(wanted - set(FEATURES)):
+            raise ValueError(f"unknown TID features {unknown}; expected names from {sorted(FEATURES)}")
+        self.features = tuple(f for f in FEATURES if f in wanted)
         self.pipeline = FeaturePipeline(airframe, base, first.tid_rate_hz,
-                                        dict(first.tid_variants))  # type: ignore[arg-type]
+                                        dict(first.tid_variants),  # type: ignore[arg-type]
+                                        tid_features=self.features)
         self._tracked = [_Tracked(m) for m in models]
         self._reset_for: int | None = None
         self.samples = 0  # TID samples processed

@@ -9,7 +9,7 @@ the replay of a ``.tlog``.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Collection, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -71,10 +71,20 @@ class FeaturePipeline:
     rate_hz: float = 1000.0
     variants: Mapping[str, Variant] = field(default_factory=dict)
     binding: Binding = field(default_factory=Binding)
+    #: the TID features to compute (None: every one of :data:`~companion.tid.FEATURES`); the
+    #: physical features are then only those they are made from
+    tid_features: Collection[str] | None = None
 
     def __post_init__(self) -> None:
         self.aligner = Aligner(AlignerConfig(rate_hz=self.rate_hz))
         self.transform = TidTransform(self.airframe, self.base, self.rate_hz, self.variants)
+        if self.tid_features is not None:
+            unknown = sorted(set(self.tid_features) - set(FEATURES))
+            if unknown:
+                raise ValueError(f"unknown TID features {unknown}; expected names from {sorted(FEATURES)}")
+        self._tid_names = tuple(n for n in FEATURES if self.tid_features is None or n in self.tid_features)
+        self._physical = None if self.tid_features is None else frozenset(
+            k for n in self._tid_names for k in self.transform.inputs(n))
         self.hover = HoverLatch(self.airframe.safety, self.airframe.motors, self.rate_hz)
         self._armed: dict[str, bool] = dict.fromkeys(FEATURES, False)
         self._reboots_seen = 0
@@ -119,21 +129,23 @@ class FeaturePipeline:
         yield self.pull()
 
     def _process(self, batch: AlignedBatch, refs: features.References) -> FeatureBatch:
-        phys = features.compute(batch, refs, self.airframe.motors)
-        tid = to_tid(self.transform, phys, refs, self._armed)
+        phys = features.compute(batch, refs, self.airframe.motors, self._physical)
+        tid = to_tid(self.transform, phys, refs, self._armed, self._tid_names)
         return FeatureBatch(batch.time_us, phys, tid, batch.segment_start)
 
 
 def to_tid(transform: TidTransform, phys: Mapping[str, Array], refs: features.References,
-           armed: dict[str, bool]) -> dict[str, Array]:
-    """Every feature through its TID filter, carrying the filters' state from call to call.
+           armed: dict[str, bool], names: Iterable[str] | None = None) -> dict[str, Array]:
+    """Every feature (or those ``names``) through its TID filter, carrying the filters' state
+    from call to call.
 
     ``armed[name]`` is true while the feature's filter runs on from the previous call; a run of
     finite samples that starts after NaNs (or with the filter not armed) restarts it at that
     run's first value. Hover-baseline features are transformed about their latched mean.
     """
     tid: dict[str, Array] = {}
-    for name, spec in FEATURES.items():
+    for name in FEATURES if names is None else names:
+        spec = FEATURES[name]
         # the deviation from the hover mean (NaN, so no TID value, until hover is latched)
         base = getattr(refs, name) if spec.hover_baseline else 0.0
         if transform.filters[name].identity:

@@ -100,6 +100,9 @@ def replay(path: DetectionPath, reader: TlogReader, *, out: TextIO | None = None
 
     Each event is written to ``out`` as one JSON line as soon as it is known (and returned).
     """
+    if keep_trace and (missing := [n for n in _PLOTTED if n not in path.features]):
+        raise ValueError(f"keep_trace needs the features {missing}, which this path does not compute: "
+                         f"build it with DetectionPath(..., extra_features={_PLOTTED})")
     events: list[dict[str, Any]] = []
     trace = Trace() if keep_trace else None
     counts = {m.card.isp: 0 for m in path.models}
@@ -348,7 +351,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     air, base = load_profile(args.airframe), load_profile(args.base)
     models = [with_threshold(load_model(m), args.threshold) for m in args.model]
     try:
-        path = DetectionPath(air, base, models)
+        path = DetectionPath(air, base, models, extra_features=_PLOTTED if plot_to is not None else ())
     except ValueError as exc:  # pragma: no cover - argparse requires at least one --model
         raise ModelError(args.model[0], str(exc)) from exc
     reader = read_tlog(args.log)

@@ -115,3 +115,25 @@ def test_a_servo_stream_that_starts_late_still_gives_the_yaw_output_reference() 
     latch = HoverLatch(BASE.safety, BASE.motors, rate)
     latch.update(none)
     assert math.isnan(latch.refs.yaw_out)
+
+
+def test_any_subset_of_the_features_is_computed_as_the_whole_set_computes_it() -> None:
+    """The live path asks only for what its models read: each feature is then the same array,
+    to the bit, as when every feature is computed."""
+    rng = np.random.default_rng(5)
+    b = batch(40)
+    for name in b.fields:
+        if not name.startswith("target"):
+            b.fields[name] = b.fields[name] + rng.normal(0.0, 0.3, 40)
+    b.fields["target_z"][::3] = -1.4
+    refs = References(z_ned=-1.5, yaw=0.2, yaw_out=0.01, acc_norm=0.1)
+    whole = compute(b, refs, BASE.motors)
+    names = list(whole)
+    for _ in range(30):
+        subset = [n for n in names if rng.random() < 0.3]
+        got = compute(b, refs, BASE.motors, subset)
+        assert list(got) == [n for n in names if n in subset]
+        for n in subset:
+            assert np.array_equal(got[n], whole[n], equal_nan=True), n
+    with pytest.raises(ValueError, match="unknown features \\['ez'\\]"):
+        compute(b, refs, BASE.motors, ["e_z", "ez"])

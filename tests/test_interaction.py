@@ -12,6 +12,7 @@ from companion.messages import Received
 from companion.model import load_model
 from companion.profile import load_profile
 from companion.sim import simulate
+from companion.tid import FEATURES
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE = load_profile(ROOT / "airframes" / "qdrone-base.yaml")
@@ -41,3 +42,31 @@ def test_pulling_when_due_finds_the_same_detections_as_pulling_on_every_message(
     assert [(f.isp, f.time_us, f.onset_us) for f in due] == [(f.isp, f.time_us, f.onset_us) for f in every]
     assert [f.p for f in due] == pytest.approx([f.p for f in every], abs=1e-6)
     assert n_due * 10 < n_every  # and with far fewer pulls
+
+
+def test_the_path_computes_only_the_features_its_models_read_and_the_same_p() -> None:
+    """The live path skips every feature no loaded model reads (CPU and latency); what the
+    models read, and so every P, is what the path computing all features gives, to the bit."""
+    sdp = load_model(ROOT / "models" / "sdp")
+    lean = DetectionPath(HEXA, BASE, [sdp])
+    full = DetectionPath(HEXA, BASE, [sdp], extra_features=FEATURES)
+    assert lean.features == tuple(f for f in FEATURES if f in sdp.card.features)
+    assert full.features == tuple(FEATURES)
+    r = simulate(HEXA, "sdp", 0, duration_s=16.0, count=2)
+    found: dict[str, list[Finding]] = {"lean": [], "full": []}
+    p: dict[str, list[float]] = {"lean": [], "full": []}
+    for _, m in r.messages:
+        for name, path in (("lean", lean), ("full", full)):
+            path.push(Received(1, 1, m))
+            found[name].extend(path.pull())
+            p[name].extend(path.last_steps["sdp"][1].tolist())
+            for b in path.last_batches:
+                assert set(b.tid) == set(path.features)
+    assert found["lean"], "the scenario should be detected"
+    assert found["lean"] == found["full"]
+    assert p["lean"] == p["full"] and len(p["lean"]) > 1000
+
+
+def test_an_unknown_extra_feature_is_named() -> None:
+    with pytest.raises(ValueError, match="unknown TID features \\['e_zz'\\]"):
+        DetectionPath(HEXA, BASE, [load_model(ROOT / "models" / "sdp")], extra_features=("e_zz",))

@@ -219,3 +219,16 @@ def test_a_telemetry_gap_is_reported_and_replay_goes_on(tmp_path: Path,
     assert gaps and all(e["time_boot_ms"] * 1000 <= cut + 1_000_000 for e in gaps)
     assert got[-1]["aligner"]["gaps"] == len(gaps)
     assert got[-1]["detections"] == {"sdp": 1}
+
+
+def test_a_plot_of_one_model_gets_the_plotted_features_the_model_does_not_read(
+        twist: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """SDP reads no yaw; the plot draws it: the CLI's path computes it for the plot, and a
+    path built without it refuses to keep a trace, naming what is missing."""
+    out = tmp_path / "sdp.png"
+    got, _ = replay(capsys, twist, SDP, extra=("--plot", str(out)))
+    assert got[-1]["event"] == "summary" and out.read_bytes()[:4] == b"\x89PNG"
+    from companion.replay import replay as run_replay
+    path = DetectionPath(load_profile(F550), load_profile(BASE), [load_model(SDP)])
+    with pytest.raises(ValueError, match="keep_trace needs the features \\['yaw'\\]"):
+        run_replay(path, read_tlog(twist), keep_trace=True)
