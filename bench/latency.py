@@ -3,7 +3,7 @@ autopilot (``companion sim serve``), each its own process, over loopback UDP.
 
     .venv/bin/python bench/latency.py [--runs 3] [--pulls 12] [--hover-s 60] [--streams 250/50/250]
         [--airframe airframes/f550-hexa.yaml] [--model models/sdp] [--link-floor]
-        [--cprofile service.prof] [--inherit-env] [--skip-cpu] [--skip-latency]
+        [--cprofile service.prof] [--inherit-env] [--skip-cpu] [--skip-latency] [--no-read-pacing]
     .venv/bin/python bench/latency.py --block-costs
 
 The airframe is a copy of ``--airframe`` (default f550-hexa: ArduPilot, GUIDED hold, servo
@@ -97,6 +97,10 @@ unless ``unit_env=False``."""
 # -- processes (memory.py uses these too) ---------------------------------------------------------
 
 
+SERVICE_ARGS: list[str] = []
+"""Extra ``companion run`` arguments for every service started (``--no-read-pacing``)."""
+
+
 def companion_cmd(*args: str, cprofile: str | None = None) -> list[str]:
     prof = ["-m", "cProfile", "-o", cprofile] if cprofile else []
     return [sys.executable, *prof, "-m", "companion.cli", *args]
@@ -161,6 +165,7 @@ def start_service(port: int, airframe: Path, models: Sequence[str], folder: Path
             "--events-dir", str(folder / "events"), "--status-file", str(folder / "status.json")]
     for m in models:
         args += ["--model", m]
+    args += SERVICE_ARGS
     with open(folder / "service.out", "wb") as out:
         return subprocess.Popen(companion_cmd(*args, cprofile=cprofile), cwd=ROOT, env=env,
                                 stdout=out, stderr=subprocess.STDOUT)
@@ -511,8 +516,12 @@ def main() -> None:
     ap.add_argument("--inherit-env", action="store_true",
                     help="run the service in this environment as it is, not with the systemd unit's "
                          "OPENBLAS_NUM_THREADS=1 (and PYTHONUNBUFFERED, PYTHONDONTWRITEBYTECODE)")
+    ap.add_argument("--no-read-pacing", action="store_true",
+                    help="run the service with --no-read-pacing (every datagram read as it comes)")
     ap.add_argument("--block-costs", action="store_true", help="only the offline pull-block what-if")
     args = ap.parse_args()
+    if args.no_read_pacing:
+        SERVICE_ARGS.append("--no-read-pacing")
     rates = [float(x) for x in args.streams.split("/")]
     models = args.model or [str(ROOT / "models" / "sdp")]
     if args.block_costs:

@@ -24,6 +24,7 @@ from companion.messages import Received
 from companion.model import Model
 from companion.pipeline import FeatureBatch, FeaturePipeline
 from companion.profile import Profile
+from companion.resample import REQUIRED
 from companion.tid import FEATURES
 
 __all__ = ["DetectionPath", "Finding"]
@@ -89,6 +90,36 @@ class _Tracked:
         self.run_start_us = math.nan
 
 
+class _Arrivals:
+    """Per required stream, the least (read time − stamp) of its samples over the last one to
+    two windows: a sample stamped t is not read before t + that (the transport's least delay
+    and the offset between the autopilot's clock and ours; the windows let it follow a
+    drifting clock)."""
+
+    WINDOW_S = 1.0
+
+    def __init__(self) -> None:
+        self._now: dict[str, float] = {}
+        self._before: dict[str, float] = {}
+        self._since: float | None = None
+
+    def note(self, stream: str, stamp_us: float, arrived: float) -> None:
+        if self._since is None:
+            self._since = arrived
+        elif arrived - self._since >= self.WINDOW_S:
+            self._before, self._now, self._since = self._now, {}, arrived
+        d = arrived - stamp_us * 1e-6
+        held = self._now.get(stream)
+        if held is None or d < held:
+            self._now[stream] = d
+
+    def least(self, stream: str) -> float | None:
+        a, b = self._now.get(stream), self._before.get(stream)
+        if a is None or b is None:
+            return a if b is None else b
+        return min(a, b)
+
+
 class DetectionPath:
     """Telemetry → findings, for one airframe and one or more models (one per ISP).
 
@@ -124,6 +155,7 @@ class DetectionPath:
                                         dict(first.tid_variants),  # type: ignore[arg-type]
                                         tid_features=self.features)
         self._tracked = [_Tracked(m) for m in models]
+        self._arrivals = _Arrivals()
         self._reset_for: int | None = None
         self.samples = 0  # TID samples processed
         #: the feature batches the last :meth:`pull` processed (read-only; for plots, analysis)
@@ -154,9 +186,13 @@ class DetectionPath:
         return {t.detector.model.card.isp: (cat([a for a, _ in t.pulled]), cat([p for _, p in t.pulled]))
                 for t in self._tracked}
 
-    def push(self, rx: Received) -> None:
-        """One message off the link (or a log): only the bound autopilot's are used."""
-        self.pipeline.push(rx)
+    def push(self, rx: Received, arrived: float | None = None) -> None:
+        """One message off the link (or a log): only the bound autopilot's are used.
+        ``arrived``: when it was read, in any clock of seconds (the service's loop time), for
+        :meth:`not_due_before`."""
+        kept = self.pipeline.push(rx)
+        if kept is not None and arrived is not None and kept[0] in REQUIRED:
+            self._arrivals.note(kept[0], kept[1], arrived)
 
     def pull_due(self) -> bool:
         """Whether a :meth:`pull` now could complete a detection, no later than pulling on
@@ -169,12 +205,45 @@ class DetectionPath:
         as it is complete. The aligner, features and TID then run on blocks instead of on each
         datagram, and no detection comes any later.
         """
-        batch = 1
-        if not any(t.detector.last_p > t.detector.decision.threshold for t in self._tracked):
-            batch = min(t.detector.decision.persistence for t in self._tracked)
-        need = min(t.detector.steps.needed + (batch - 1) * t.detector.steps.decimation
+        return self.pipeline.aligner.ready_ticks() >= self._need(self._above())
+
+    def _above(self) -> bool:
+        """Whether a model's last P is above its threshold (every step is then pulled)."""
+        return any(t.detector.last_p > t.detector.decision.threshold for t in self._tracked)
+
+    def _need(self, above: bool) -> int:
+        """Ticks that must be ready before a pull (see :meth:`pull_due`)."""
+        batch = 1 if above else min(t.detector.decision.persistence for t in self._tracked)
+        return min(t.detector.steps.needed + (batch - 1) * t.detector.steps.decimation
                    for t in self._tracked)
-        return self.pipeline.aligner.ready_ticks() >= need
+
+    def not_due_before(self) -> float | None:
+        """The earliest time (the clock of :meth:`push`'s ``arrived``) at which a message
+        could arrive that makes :meth:`pull_due` true; None where that is now, or not known.
+
+        While no P is above its threshold, the next pull waits for the tick ``need`` ticks
+        ahead: every required stream must bring a sample stamped at or after it. A sample
+        stamped t cannot be read before t plus the least delay from stamp to read seen on
+        its stream lately (:class:`_Arrivals`: the autopilot's clock offset included), so
+        until the latest of those the link need not be read for the detection's sake (the
+        service then lets the socket fill: one wake-up per pull instead of one per datagram).
+        """
+        if self._above():
+            return None  # every step is pulled as it completes
+        aligner = self.pipeline.aligner
+        t_need = aligner.tick_time_us(self._need(False))
+        if t_need is None:
+            return None
+        latest: float | None = None
+        for s in REQUIRED:
+            if aligner.newest_us(s) >= t_need:
+                continue
+            least = self._arrivals.least(s)
+            if least is None:
+                return None
+            at = t_need * 1e-6 + least
+            latest = at if latest is None else max(latest, at)
+        return latest
 
     def pull(self) -> list[Finding]:
         """Process what the pushed messages completed; the detections, in time order."""

@@ -734,6 +734,13 @@ class Parser:
 # ---------------------------------------------------------------------------------------------
 
 
+MIN_DEFER_S = 0.003
+"""A deferral of reads shorter than this is not worth its two system calls and timer."""
+MAX_DEFER_S = 0.1
+"""The longest :meth:`Link.defer_reads` lets the socket fill (100 ms: a few hundred datagrams
+at most, well inside the receive buffer)."""
+
+
 class CommandResult(enum.Enum):
     """How a command ended: the autopilot's MAV_RESULT, or why there was none."""
 
@@ -1192,6 +1199,26 @@ class Link:
             self._judge_quality(now)  # here, not in _watch: a stream request may hold that up
             await asyncio.sleep(min(self.config.heartbeat_s, self.config.lost_after_s / 4))
 
+    def defer_reads(self, until: float) -> bool:
+        """Let the socket fill until the loop time ``until`` (at most :data:`MAX_DEFER_S`
+        ahead; not at all for less than :data:`MIN_DEFER_S`), for a listener that needs
+        nothing before then: see :meth:`UdpTransport.defer_reads`. Refused (False) while a
+        command waits for its ACK, and on a transport that is not UDP. :meth:`command`
+        reads the socket again at once."""
+        defer = getattr(self.transport, "defer_reads", None)
+        if defer is None or self._pending:
+            return False
+        now = asyncio.get_running_loop().time()
+        if until - now < MIN_DEFER_S:
+            return False
+        defer(min(until, now + MAX_DEFER_S))
+        return True
+
+    def resume_reads(self) -> None:
+        resume = getattr(self.transport, "resume_reads", None)
+        if resume is not None:
+            resume()
+
     async def command(self, command: int, params: Sequence[float] = (), *,
                       timeout_s: float | None = None, retries: int | None = None,
                       within_s: float | None = None,
@@ -1218,6 +1245,7 @@ class Link:
         t0 = loop.time()
         if self.target is None:
             return CommandOutcome(command, CommandResult.NOT_BOUND, 0, 0.0)
+        self.resume_reads()  # its ACK must be read as soon as it comes
         lock = self._locks.setdefault(command, asyncio.Lock())
         async with lock:
             attempts, progress, heard_progress = 0, 0, False

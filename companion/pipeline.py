@@ -89,9 +89,11 @@ class FeaturePipeline:
         self._armed: dict[str, bool] = dict.fromkeys(FEATURES, False)
         self._reboots_seen = 0
 
-    def push(self, rx: Received) -> None:
+    def push(self, rx: Received) -> tuple[str, float] | None:
+        """One message; (stream, autopilot µs) of the sample the aligner kept, if it kept one."""
         if self.binding.accepts(rx):
-            self.aligner.push(rx.message)
+            return self.aligner.push(rx.message)
+        return None
 
     def pull(self) -> list[FeatureBatch]:
         out = []

@@ -170,34 +170,35 @@ class Aligner:
 
     # ------------------------------------------------------------------ input
 
-    def push(self, msg: Message) -> None:
-        """Feed one message (only the bound autopilot's: the caller filters senders)."""
+    def push(self, msg: Message) -> tuple[str, float] | None:
+        """Feed one message (only the bound autopilot's: the caller filters senders).
+        Returns (stream, autopilot µs) of the sample kept, None where none was."""
         sample = stream_sample(msg)
         if sample is None:
-            return
+            return None
         stream, t, values = sample
         if stream == "servo":  # SERVO_OUTPUT_RAW.time_usec is 32 bits: it wraps every 71.6 min
             t = self._unwrap_servo(t)
         if stream in REQUIRED and not all(math.isfinite(v) for v in values):
             self.stats.non_finite += 1
-            return
+            return None
         if any(abs(values[i]) > lim for i, lim in _LIMITS.get(stream, ())):
             self.stats.implausible += 1  # (a NaN, allowed in the target, compares false)
-            return
+            return None
         ts, vs = self._t[stream], self._v[stream]
         if ts and t <= ts[-1]:
             if t == ts[-1] or t in ts:
                 self.stats.duplicate += 1
-                return
+                return None
             if ts[-1] - t > self.config.reboot_s * 1e6 and stream in REQUIRED:
                 if self._reboot_candidate(stream, t):
                     self.stats.held_back += 1
-                    return
+                    return None
                 self._reboot(stream, t)
                 ts, vs = self._t[stream], self._v[stream]
             elif t <= self._emitted_until:
                 self.stats.late += 1
-                return
+                return None
             else:
                 if len(ts) == ts.maxlen:  # a full buffer: the oldest sample makes room
                     ts.popleft()
@@ -208,13 +209,14 @@ class Aligner:
                 vs.insert(i, values)
                 self.stats.reordered += 1
                 self.stats.accepted[stream] += 1
-                return
+                return stream, t
         self._back[stream] = None
         if len(ts) == ts.maxlen:
             self.stats.overflow += 1
         ts.append(t)
         vs.append(values)
         self.stats.accepted[stream] += 1
+        return stream, t
 
     def _unwrap_servo(self, t: float) -> float:
         """Put a 32-bit servo timestamp on the 64-bit boot clock of the other streams.
@@ -255,6 +257,18 @@ class Aligner:
             return 1 << 30
         ready_until = min(self._t[s][-1] for s in REQUIRED)
         return max(0, math.floor(ready_until / self.period_us + 1e-9) - self._next_tick + 1)
+
+    def tick_time_us(self, ahead: int) -> float | None:
+        """Autopilot time of the ``ahead``-th tick from the next one to emit (1: that one);
+        None before the clock has started."""
+        if self._next_tick is None:
+            return None
+        return (self._next_tick + ahead - 1) * self.period_us
+
+    def newest_us(self, stream: str) -> float:
+        """Autopilot time of a stream's newest sample (−inf: none)."""
+        ts = self._t[stream]
+        return ts[-1] if ts else -math.inf
 
     def pull(self) -> list[AlignedBatch]:
         """Every tick that can be computed now, as batches of consecutive ticks."""

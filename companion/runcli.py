@@ -72,6 +72,9 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
                         "drop every unsigned packet")
     p.add_argument("--log-format", choices=("text", "json"), default=_env("LOG_FORMAT", "text"),
                    help="how events are printed on stdout (default text)")
+    p.add_argument("--no-read-pacing", action="store_true", default=_env("NO_READ_PACING") == "1",
+                   help="read every UDP datagram as it comes (default: between pulls, leave the socket "
+                        "unread until the datagram that can complete the next one; less CPU)")
     p.set_defaults(func=_cmd_run, run_parser=p)
 
     r = sub.add_parser("record", help="record a live MAVLink link into a .tlog")
@@ -115,7 +118,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                         dry_run=args.dry_run, require_enable=args.require_enable,
                         system_id=args.system_id, target_system=args.target_system,
                         status_file=Path(args.status_file) if args.status_file else None,
-                        signing_key=signing_key, echo=args.log_format)
+                        signing_key=signing_key, echo=args.log_format,
+                        pace_reads=not args.no_read_pacing)
     service = Service(cfg)
     print(f"handover-companion: {vehicle} on {args.connection}, models "
           f"{', '.join(m.card.isp for m in loaded)}, events in {args.events_dir}"

@@ -114,6 +114,12 @@ _SEVERITIES = {"debug": MAV_SEVERITY_INFO, "info": MAV_SEVERITY_INFO, "notice": 
                "critical": MAV_SEVERITY_CRITICAL}
 
 
+READ_MARGIN_S = 0.002
+"""Paced reads resume this long before the earliest the next pull's data can be read."""
+_PACED_STATES = frozenset({"on_ground", "airborne", "hover_settling", "ready"})
+"""The states in which reads are paced: waiting for a detection, with no command in flight."""
+
+
 @dataclass(frozen=True, slots=True)
 class ServiceConfig:
     """Everything ``companion run`` was told; checked by :meth:`Service.check`."""
@@ -141,6 +147,9 @@ class ServiceConfig:
     signing_key: bytes | None = field(default=None, repr=False)  # MAVLink 2 signing
     echo: str = ""  # "text" or "json": print every event on stdout as well (the terminal, journald)
     echo_kinds: frozenset[str] | None = None  # only these kinds (default: all)
+    # between pulls, leave the socket unread until the datagram that can complete the next one
+    # (DetectionPath.not_due_before); False: read every datagram as it comes
+    pace_reads: bool = True
 
     def link_config(self) -> LinkConfig:
         if self.link is not None:
@@ -340,12 +349,19 @@ class Service:
         raise LinkError("the MAVLink link stopped")
 
     def _messages(self, batch: list[tuple[float, Received]]) -> None:
+        path = self.path
         for mono, rx in batch:
             self._observe(mono, rx)
-            self.path.push(rx)
-        if self.path.pull_due():
-            for f in self.path.pull():
+            path.push(rx, mono)
+        if path.pull_due():
+            for f in path.pull():
                 self._found(f)
+        if self.config.pace_reads and self.state in _PACED_STATES:
+            # nothing can complete the next pull before this: let the socket fill until
+            # just before it (one wake-up per pull, not one per datagram)
+            at = path.not_due_before()
+            if at is not None:
+                self.link.defer_reads(at - READ_MARGIN_S)
 
     def _observe(self, mono: float, rx: Any) -> None:
         m, v = rx.message, self.vehicle

@@ -196,6 +196,8 @@ class UdpTransport:
         self._inode: bytes | None = None  # the socket's, for kernel_drops
         self.receive_buffer = 0  # the socket's SO_RCVBUF once open, bytes (see UDP_RECEIVE_BUFFER)
         self._view = memoryview(self._buf)
+        self._resume: asyncio.TimerHandle | None = None  # while reads are deferred
+        self.wakeups = 0  # read callbacks that found datagrams
 
     @property
     def dropped(self) -> int:
@@ -278,12 +280,40 @@ class UdpTransport:
             got.append((bytes(view[:n]), addr))
         if not got:
             return
+        self.wakeups += 1
         if self.sink is not None:
             self.last_from = got[-1][1]
             self.sink(got)
         else:
             for d in got:
                 self._queue.put(d)
+
+    def defer_reads(self, until: float) -> None:
+        """Leave the socket unread until the loop time ``until`` (the datagrams wait in the
+        kernel's buffer), then read it as before. For a caller that knows nothing it needs can
+        arrive before then: one wake-up at ``until`` instead of one per datagram."""
+        if self._sock is None:
+            return
+        loop = asyncio.get_running_loop()
+        if self._resume is None:
+            loop.remove_reader(self._sock.fileno())
+        else:
+            self._resume.cancel()
+        self._resume = loop.call_at(until, self.resume_reads)
+
+    def resume_reads(self) -> None:
+        """Read the socket as datagrams come again (at once: what waits is read next)."""
+        if self._resume is None:
+            return
+        self._resume.cancel()
+        self._resume = None
+        if self._sock is not None:
+            asyncio.get_running_loop().add_reader(self._sock.fileno(), self._readable)
+
+    @property
+    def deferred(self) -> bool:
+        """Whether reads are deferred now (:meth:`defer_reads`)."""
+        return self._resume is not None
 
     def pin(self, addr: tuple[Any, ...]) -> None:
         """``udpin``: send only to ``addr`` from now on (the bound autopilot's address, which
@@ -317,6 +347,9 @@ class UdpTransport:
     async def close(self) -> None:
         self._queue.close()
         self._closed.set()
+        if self._resume is not None:
+            self._resume.cancel()
+            self._resume = None
         if self._sock is not None:
             with contextlib.suppress(Exception):
                 asyncio.get_running_loop().remove_reader(self._sock.fileno())

@@ -5,12 +5,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from companion.interaction import DetectionPath, Finding
 from companion.messages import Received
 from companion.model import load_model
 from companion.profile import load_profile
+from companion.resample import stream_sample
 from companion.sim import simulate
 from companion.tid import FEATURES
 
@@ -70,3 +72,41 @@ def test_the_path_computes_only_the_features_its_models_read_and_the_same_p() ->
 def test_an_unknown_extra_feature_is_named() -> None:
     with pytest.raises(ValueError, match="unknown TID features \\['e_zz'\\]"):
         DetectionPath(HEXA, BASE, [load_model(ROOT / "models" / "sdp")], extra_features=("e_zz",))
+
+
+def test_no_datagram_that_completes_a_pull_arrives_before_the_path_said_it_could() -> None:
+    """The service leaves the socket unread until ``not_due_before()``: over a flight with a
+    pull, whose datagrams come with a clock offset and a varying delay, the datagram that
+    makes each pull due is never read before that time (less the service's 2 ms margin),
+    the wait it allows is most of a pull's period, and once a P is above its threshold there
+    is no wait at all."""
+    from companion.service import READ_MARGIN_S
+
+    path = DetectionPath(HEXA, BASE, [load_model(ROOT / "models" / "sdp")])
+    r = simulate(HEXA, "sdp", 0, duration_s=16.0, count=2)
+    rng = np.random.default_rng(3)
+    offset = 1234.5  # our clock minus the autopilot's, s
+    arrivals = []
+    for _, m in r.messages:
+        kept = stream_sample(m)
+        stamp = kept[1] * 1e-6 if kept is not None else None
+        if stamp is None:
+            continue
+        arrivals.append((stamp + offset + 0.001 + rng.exponential(0.002), m))
+    arrivals.sort(key=lambda a: a[0])
+    bound: float | None = None
+    since = None
+    leads, hot = [], 0
+    for at, m in arrivals:
+        path.push(Received(1, 1, m), at)
+        if path.pull_due():
+            if bound is not None:
+                assert at >= bound - READ_MARGIN_S, f"read {1e3 * (bound - at):.1f} ms early"
+                leads.append(bound - since)
+            path.pull()
+            bound, since = path.not_due_before(), at
+            if bound is None and path._above():
+                hot += 1
+    assert len(leads) > 200
+    assert float(np.median(leads)) > 0.025  # of a 50 ms pull period
+    assert hot > 0  # the pull's steps were above the threshold at times: no waiting then

@@ -587,3 +587,91 @@ def test_a_transport_without_a_kernel_drop_count_leaves_it_out_of_the_notice() -
         assert "kernel_dropped" not in notice.detail and notice.detail["lost_pct"] > 20
 
     asyncio.run(_with_link(body, quality_window_s=1.0))
+
+
+def test_deferred_reads_leave_the_socket_unread_until_then_and_lose_nothing(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """While reads are deferred, the datagrams wait in the kernel: the listener gets none of
+    them before the deferral ends, then all of them, in order, in one wake-up; a deferral is
+    capped at MAX_DEFER_S."""
+    monkeypatch.setattr("companion.link.MAX_DEFER_S", 1.0)
+
+    async def main() -> None:
+        listen = await open_transport("udpin:127.0.0.1:0")
+        port = listen.local_address[1]  # type: ignore[attr-defined]
+        enc = Encoder(1, 1)
+        cfg = LinkConfig(f"udpin:127.0.0.1:{port}", **FAST)  # type: ignore[arg-type]
+        wakeups: list[tuple[float, list[int]]] = []
+        loop = asyncio.get_running_loop()
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            async with Link(cfg, listen) as link:
+                link.listen(lambda batch: wakeups.append(
+                    (loop.time(), [rx.message.time_boot_ms for _, rx in batch
+                                   if isinstance(rx.message, Attitude)])))
+                s.sendto(enc.encode(HB), ("127.0.0.1", port))
+                await _until(lambda: link.connected)
+                until = loop.time() + 0.3
+                assert link.defer_reads(until)
+                assert listen.deferred  # type: ignore[attr-defined]
+                for i in range(20):
+                    s.sendto(enc.encode(Attitude(i, 0, 0, 0, 0, 0, 0)), ("127.0.0.1", port))
+                    await asyncio.sleep(0.005)
+                await _until(lambda: any(w for _, w in wakeups))
+                at, got = next((t, w) for t, w in wakeups if w)
+                assert at >= until
+                assert got == list(range(20))  # all of them, in order, at once
+                assert not listen.deferred  # type: ignore[attr-defined]
+                assert not link.defer_reads(loop.time() + 0.001)  # too short to be worth it
+                monkeypatch.setattr("companion.link.MAX_DEFER_S", 0.05)
+                wakeups.clear()
+                t0 = loop.time()
+                assert link.defer_reads(t0 + 60.0)
+                s.sendto(enc.encode(Attitude(99, 0, 0, 0, 0, 0, 0)), ("127.0.0.1", port))
+                await _until(lambda: any(w for _, w in wakeups))
+                assert loop.time() - t0 < 30.0  # the cap, not the minute asked for
+        await listen.close()
+
+    asyncio.run(main())
+
+
+def test_a_command_reads_the_socket_at_once_and_no_deferral_waits_on_its_ack(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A command sent while reads are deferred gets its ACK as soon as the autopilot answers
+    (not after the deferral: longer here than all its attempts), and reads cannot be deferred
+    while it waits for one."""
+    monkeypatch.setattr("companion.link.MAX_DEFER_S", 10.0)
+
+    async def main() -> None:
+        listen = await open_transport("udpin:127.0.0.1:0")
+        port = listen.local_address[1]  # type: ignore[attr-defined]
+        cfg = LinkConfig(f"udpin:127.0.0.1:{port}", **FAST)  # type: ignore[arg-type]
+        loop = asyncio.get_running_loop()
+        peer = await open_transport(f"udpout:127.0.0.1:{port}")
+        enc, parser = Encoder(1, 1), Parser()
+
+        async def autopilot() -> None:
+            while True:
+                for rx in parser.feed(await peer.recv()):
+                    m = rx.message
+                    if isinstance(m, CommandLong):
+                        await peer.send(enc.encode(CommandAck(m.command, MAV_RESULT_ACCEPTED)))
+
+        task = asyncio.create_task(autopilot())
+        try:
+            async with Link(cfg, listen) as link:
+                await peer.send(enc.encode(HB))
+                await _until(lambda: link.connected)
+                assert link.defer_reads(loop.time() + 5.0)
+                t0 = loop.time()
+                cmd = asyncio.create_task(link.command(MAV_CMD_DO_GRIPPER, (1, 0)))
+                await asyncio.sleep(0)
+                assert not link.defer_reads(loop.time() + 5.0)  # an ACK is awaited
+                out = await cmd
+                assert out.result is CommandResult.ACCEPTED and out.attempts == 1
+                assert loop.time() - t0 < 4.0  # not the 5 s deferral
+        finally:
+            task.cancel()
+            await peer.close()
+            await listen.close()
+
+    asyncio.run(main())

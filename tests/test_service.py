@@ -165,6 +165,29 @@ def test_ardupilot_pull_holds_in_guided_at_the_onset_position_then_moves_the_ser
     assert ack_t - f.pull_start_monotonic() <= PULL_TO_RELEASE_S
 
 
+def test_paced_reads_wake_the_service_a_fraction_as_often_and_release_as_soon(tmp_path: Path) -> None:
+    """Between pulls the service leaves its socket unread until the datagram that can complete
+    the next one (one wake-up per pull instead of one per datagram): the flight is detected
+    and released within the same bound as the same flight flown with every datagram read as
+    it comes, with well under two thirds of its wake-ups."""
+    def servo_open(fake: FakeAutopilot, s: Service) -> bool:
+        return fake.servo_pwm.get(9) == 1900
+
+    async def both() -> list[Flight]:
+        return list(await asyncio.gather(
+            fly(tmp_path, HEXA, "sdp", 1, stop_when=servo_open),
+            fly(tmp_path, HEXA, "sdp", 1, stop_when=servo_open, service={"pace_reads": False})))
+
+    paced, every = asyncio.run(both())
+    for f in (paced, every):
+        assert released(f), f"not released; states {f.service.history}"
+        ack_t = f.final_acks(MAV_CMD_DO_SET_SERVO)[0][0]
+        assert ack_t - f.pull_start_monotonic() <= PULL_TO_RELEASE_S
+        assert [e for e in f.kinds("detection") if e["detail"]["acted"]]
+    wakeups = [f.service.link.transport.wakeups for f in (paced, every)]  # type: ignore[attr-defined]
+    assert wakeups[0] < 0.6 * wakeups[1], wakeups
+
+
 def test_control_goes_back_after_the_hold_unless_the_pilot_took_it_meanwhile(tmp_path: Path) -> None:
     async def pilot(fake: FakeAutopilot, svc: Service) -> None:
         while fake.gripper != "open":
