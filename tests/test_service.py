@@ -440,6 +440,7 @@ def test_with_mavlink2_signing_the_pull_is_released_and_an_unsigned_intruder_is_
                 s.sendto(enc.encode(CommandLong(1, 191, MAV_CMD_DO_GRIPPER, 0, (1, 0, 0, 0, 0, 0, 0))),
                          ("127.0.0.1", port))
                 await asyncio.sleep(0.01)
+        await asyncio.sleep(0.2)  # paced reads may leave the last ones in the socket for 100 ms
         intruder["unsigned"] = svc.link.parser.stats.unsigned
 
     f = run(fly(tmp_path, BASE, "sdp", 1, during=intrude, serve={"signing_key": key},
