@@ -74,12 +74,18 @@ def test_an_unknown_extra_feature_is_named() -> None:
         DetectionPath(HEXA, BASE, [load_model(ROOT / "models" / "sdp")], extra_features=("e_zz",))
 
 
-def test_no_datagram_that_completes_a_pull_arrives_before_the_path_said_it_could() -> None:
+@pytest.mark.parametrize("position_jitter_ms", [0, 3])
+def test_no_datagram_that_completes_a_pull_arrives_before_the_path_said_it_could(
+        position_jitter_ms: int) -> None:
     """The service leaves the socket unread until ``not_due_before()``: over a flight with a
-    pull, whose datagrams come with a clock offset and a varying delay, the datagram that
-    makes each pull due is never read before that time (less the service's 2 ms margin),
-    the wait it allows is most of a pull's period, and once a P is above its threshold there
-    is no wait at all."""
+    pull, whose datagrams come with a clock offset and a varying delay (and, second case,
+    LOCAL_POSITION_NED stamped up to 3 ms off its 20 ms cadence), the datagram that makes
+    each pull due is never read before that time (less the service's 2 ms margin), the wait
+    it allows is most of a pull's period, and once a P is above its threshold there is no
+    wait at all."""
+    import dataclasses
+
+    from companion.messages import LocalPositionNed
     from companion.service import READ_MARGIN_S
 
     path = DetectionPath(HEXA, BASE, [load_model(ROOT / "models" / "sdp")])
@@ -88,25 +94,41 @@ def test_no_datagram_that_completes_a_pull_arrives_before_the_path_said_it_could
     offset = 1234.5  # our clock minus the autopilot's, s
     arrivals = []
     for _, m in r.messages:
+        if position_jitter_ms and isinstance(m, LocalPositionNed):
+            shift = int(rng.integers(-position_jitter_ms, position_jitter_ms + 1))
+            m = dataclasses.replace(m, time_boot_ms=m.time_boot_ms + shift)
         kept = stream_sample(m)
         stamp = kept[1] * 1e-6 if kept is not None else None
         if stamp is None:
             continue
         arrivals.append((stamp + offset + 0.001 + rng.exponential(0.002), m))
     arrivals.sort(key=lambda a: a[0])
-    bound: float | None = None
-    since = None
-    leads, hot = [], 0
-    for at, m in arrivals:
-        path.push(Received(1, 1, m), at)
-        if path.pull_due():
-            if bound is not None:
-                assert at >= bound - READ_MARGIN_S, f"read {1e3 * (bound - at):.1f} ms early"
-                leads.append(bound - since)
+    # the service's reads: what has arrived is read at once as a batch; then, while the path
+    # says nothing can complete the next pull before t, nothing is read until t - margin
+    from companion.link import MAX_DEFER_S, MIN_DEFER_S
+
+    i, n, wakeups, hot, pulls, late = 0, len(arrivals), 0, 0, 0, []
+    now = arrivals[0][0]
+    while i < n:
+        if arrivals[i][0] > now:
+            now = arrivals[i][0]  # asleep until the next datagram
+        wakeups += 1
+        completing = None
+        while i < n and arrivals[i][0] <= now:
+            at, m = arrivals[i]
+            path.push(Received(1, 1, m), now)
+            if completing is None and path.pull_due():
+                completing = at
+            i += 1
+        if completing is not None:
+            pulls += 1
+            late.append(now - completing)
             path.pull()
-            bound, since = path.not_due_before(), at
-            if bound is None and path._above():
-                hot += 1
-    assert len(leads) > 200
-    assert float(np.median(leads)) > 0.025  # of a 50 ms pull period
+            hot += path._above()
+        bound = path.not_due_before()
+        if bound is not None and bound - READ_MARGIN_S - now >= MIN_DEFER_S:
+            now = min(bound - READ_MARGIN_S, now + MAX_DEFER_S)  # deferred: read then
+    assert pulls > 200
+    assert max(late) == 0.0, f"a datagram that completed a pull was read {1e3 * max(late):.1f} ms late"
+    assert wakeups < 0.5 * n, (wakeups, n)  # reading each datagram as it comes: n
     assert hot > 0  # the pull's steps were above the threshold at times: no waiting then
