@@ -737,8 +737,8 @@ class Parser:
 MIN_DEFER_S = 0.003
 """A deferral of reads shorter than this is not worth its two system calls and timer."""
 MAX_DEFER_S = 0.1
-"""The longest :meth:`Link.defer_reads` lets the socket fill (100 ms: a few hundred datagrams
-at most, well inside the receive buffer)."""
+"""The longest :meth:`Link.defer_reads` lets the socket fill (100 ms: some 55 datagrams at
+250/50/250 Hz, well inside the receive buffer)."""
 
 
 class CommandResult(enum.Enum):
