@@ -121,9 +121,9 @@ class TimedPipeline(FeaturePipeline):
 
     def _process(self, batch: AlignedBatch, refs: features.References) -> FeatureBatch:
         with self.clock.part("features"):
-            phys = features.compute(batch, refs, self.airframe.motors)
+            phys = features.compute(batch, refs, self.airframe.motors, self._physical)
         with self.clock.part("tid"):
-            tid = to_tid(self.transform, phys, refs, self._armed)
+            tid = to_tid(self.transform, phys, refs, self._armed, self._tid_names)
         return FeatureBatch(batch.time_us, phys, tid, batch.segment_start)
 
 
@@ -131,7 +131,7 @@ def timed_path(air: Profile, base: Profile, models: list[Model], clock: Clock) -
     """A DetectionPath whose stages add their time to ``clock``."""
     path = DetectionPath(air, base, models)
     old = path.pipeline
-    pipe = TimedPipeline(air, base, old.rate_hz, dict(old.variants))
+    pipe = TimedPipeline(air, base, old.rate_hz, dict(old.variants), tid_features=path.features)
     pipe.clock = clock
     pipe.aligner.pull = clock.wrap("aligner pull", pipe.aligner.pull)  # type: ignore[method-assign]
     pipe.hover.update = clock.wrap("hover latch", pipe.hover.update)  # type: ignore[method-assign]
