@@ -148,12 +148,10 @@ class DetectionPath:
         # only the TID features the models read (and ``extra_features``, e.g. for a plot):
         # every other feature's arithmetic and filter would be computed for nothing
         wanted = {f for m in models for f in m.card.features} | set(extra_features)
-        if unknown := sorted(wanted - set(FEATURES)):
-            raise ValueError(f"unknown TID features {unknown}; expected names from {sorted(FEATURES)}")
-        self.features = tuple(f for f in FEATURES if f in wanted)
         self.pipeline = FeaturePipeline(airframe, base, first.tid_rate_hz,
                                         dict(first.tid_variants),  # type: ignore[arg-type]
-                                        tid_features=self.features)
+                                        tid_features=wanted)
+        self.features = self.pipeline.tid_names
         self._tracked = [_Tracked(m) for m in models]
         self._arrivals = _Arrivals()
         self._reset_for: int | None = None

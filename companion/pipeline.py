@@ -89,6 +89,11 @@ class FeaturePipeline:
         self._armed: dict[str, bool] = dict.fromkeys(FEATURES, False)
         self._reboots_seen = 0
 
+    @property
+    def tid_names(self) -> tuple[str, ...]:
+        """The TID features computed, in :data:`~companion.tid.FEATURES`' order."""
+        return self._tid_names
+
     def push(self, rx: Received) -> tuple[str, float] | None:
         """One message; (stream, autopilot µs) of the sample the aligner kept, if it kept one."""
         if self.binding.accepts(rx):
