@@ -1,6 +1,6 @@
 # syntax=docker/dockerfile:1
 # handover-companion: the runtime only (numpy, scipy, pyyaml, pymavlink, safetensors, pyserial,
-# aiomqtt; no torch, no dev or test tools). For linux/amd64 and linux/arm64 (Raspberry Pi 4/5):
+# aiomqtt, onnxruntime; no torch, no dev or test tools). For linux/amd64 and linux/arm64 (Raspberry Pi 4/5):
 #
 #   docker buildx build --platform linux/amd64,linux/arm64 -t handover-companion .
 #

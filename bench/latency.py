@@ -4,6 +4,7 @@ autopilot (``companion sim serve``), each its own process, over loopback UDP.
     .venv/bin/python bench/latency.py [--runs 3] [--pulls 12] [--hover-s 60] [--streams 250/50/250]
         [--airframe airframes/f550-hexa.yaml] [--model models/sdp] [--link-floor]
         [--cprofile service.prof] [--inherit-env] [--skip-cpu] [--skip-latency] [--no-read-pacing]
+        [--network auto|numpy]
     .venv/bin/python bench/latency.py --block-costs
 
 The airframe is a copy of ``--airframe`` (default f550-hexa: ArduPilot, GUIDED hold, servo
@@ -98,7 +99,8 @@ unless ``unit_env=False``."""
 
 
 SERVICE_ARGS: list[str] = []
-"""Extra ``companion run`` arguments for every service started (``--no-read-pacing``)."""
+"""Extra ``companion run`` arguments for every service started (``--no-read-pacing``,
+``--network``)."""
 
 
 def companion_cmd(*args: str, cprofile: str | None = None) -> list[str]:
@@ -518,10 +520,13 @@ def main() -> None:
                          "OPENBLAS_NUM_THREADS=1 (and PYTHONUNBUFFERED, PYTHONDONTWRITEBYTECODE)")
     ap.add_argument("--no-read-pacing", action="store_true",
                     help="run the service with --no-read-pacing (every datagram read as it comes)")
+    ap.add_argument("--network", choices=("auto", "numpy"), default="auto",
+                    help="run the service with --network (numpy: the networks without onnxruntime)")
     ap.add_argument("--block-costs", action="store_true", help="only the offline pull-block what-if")
     args = ap.parse_args()
     if args.no_read_pacing:
         SERVICE_ARGS.append("--no-read-pacing")
+    SERVICE_ARGS.extend(["--network", args.network])
     rates = [float(x) for x in args.streams.split("/")]
     models = args.model or [str(ROOT / "models" / "sdp")]
     if args.block_costs:

@@ -3,7 +3,9 @@
     .venv/bin/python bench/memory.py [--runs 5] [--live-s 10] [--streams 250/50/250]
         [--airframe airframes/f550-hexa.yaml]
 
-Per run and per model set (``models/sdp``; ``models/sdp`` + ``cddp`` + ``syt``): the fake
+Per run and per model set (``models/sdp``; ``models/sdp`` + ``cddp`` + ``syt``), each with the
+networks as the product runs them (``--network auto``: onnxruntime for chunks of 3+ steps) and
+in numpy alone (``--network numpy``, rows marked so): the fake
 (``companion sim serve``, ``hover``, the airframe copy of bench/latency.py) starts first and
 plays its telemetry; then ``companion run`` starts with ``$NOTIFY_SOCKET`` set to a datagram
 socket of this script, as systemd's ``Type=notify`` does, and the unit's environment
@@ -24,6 +26,7 @@ imports before it loads a model (no model, no data).
 from __future__ import annotations
 
 import argparse
+import itertools
 import re
 import statistics
 import subprocess
@@ -34,6 +37,7 @@ from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
+import latency
 from latency import (
     ROOT,
     NotifySocket,
@@ -48,6 +52,7 @@ from latency import (
 )
 
 MODEL_SETS = {"sdp": ("sdp",), "sdp+cddp+syt": ("sdp", "cddp", "syt")}
+NETWORKS = {"": "auto", " (numpy)": "numpy"}  # label suffix → companion run --network
 STATUS_FIELDS = ("VmRSS", "VmHWM")
 FLOOR_SCRIPT = ("import re, sys; s = open('/proc/self/status').read(); "
                 "print(*(re.search(k + r':\\s+(\\d+) kB', s).group(1) for k in ('VmRSS', 'VmHWM')))")
@@ -151,13 +156,16 @@ def main() -> None:
     ap.add_argument("--live-s", type=float, default=10.0, help="seconds after READY=1 before RSS is read")
     args = ap.parse_args()
     print(f"load before: {Path('/proc/loadavg').read_text().split()[:3]}", flush=True)
-    results: dict[str, list[Start]] = {label: [] for label in MODEL_SETS}
+    results: dict[str, list[Start]] = {label + n: [] for label in MODEL_SETS for n in NETWORKS}
     with tempfile.TemporaryDirectory(prefix="bench-memory-") as d:
         tmp = Path(d)
         airframe = airframe_copy(Path(args.airframe), [float(x) for x in args.streams.split("/")], tmp)
         for run in range(1, args.runs + 1):
-            for label, models in MODEL_SETS.items():
-                s = measure_start(airframe, models, args.live_s, tmp, run, label)
+            for (label, models), (suffix, network) in itertools.product(MODEL_SETS.items(),
+                                                                          NETWORKS.items()):
+                latency.SERVICE_ARGS[:] = ["--network", network]
+                s = measure_start(airframe, models, args.live_s, tmp, run, label + network)
+                label += suffix
                 results[label].append(s)
                 print(f"  run {run} {label}: ready {s.ready_s:.2f} s, RSS {s.rss_mb:.1f} MB, "
                       f"HWM {s.hwm_mb:.1f} MB ({s.state})", flush=True)
@@ -167,12 +175,12 @@ def main() -> None:
 
     print(f"\n`companion run` ({Path(args.airframe).name}, streams {args.streams} Hz), "
           f"{args.runs} runs, medians (min-max)")
-    print(f"{'models':14s} {'READY=1 s':>18s} {'VmRSS MB':>20s} {'VmHWM MB':>20s}  state at read")
+    print(f"{'models':22s} {'READY=1 s':>18s} {'VmRSS MB':>20s} {'VmHWM MB':>20s}  state at read")
     for label, starts in results.items():
         def cell(xs: list[float], fmt: str) -> str:
             return f"{statistics.median(xs):{fmt}} ({min(xs):{fmt}}-{max(xs):{fmt}})"
 
-        print(f"{label:14s} {cell([s.ready_s for s in starts], '.2f'):>18s} "
+        print(f"{label:22s} {cell([s.ready_s for s in starts], '.2f'):>18s} "
               f"{cell([s.rss_mb for s in starts], '.1f'):>20s} {cell([s.hwm_mb for s in starts], '.1f'):>20s}"
               f"  {', '.join(sorted({s.state for s in starts}))}")
 

@@ -18,7 +18,8 @@ in-process (its ``main``: loading the profiles and the model, one JSON line per 
 real time.
 
 Table 2, ways of running the same network (the model's weights) on the same normalised
-inputs: ours (numpy, one step per 10 TID samples, in the chunks the pulls give), numpy one
+inputs: ours (one step per 10 TID samples, in the chunks the pulls give: onnxruntime for chunks
+of 3+ steps, numpy below, as the product runs it), numpy alone on the same chunks, numpy one
 step per call, torch eager ``nn.LSTM`` one step per call with the state carried (fed our
 block means; and at 1 kHz, one step per TID sample: the naive way to run the paper's network),
 torch fed our chunks. Per TID sample is the time for the flight's steps over its TID samples
@@ -43,6 +44,7 @@ for _var in THREAD_VARS:
 import argparse  # noqa: E402
 import contextlib  # noqa: E402
 import cProfile  # noqa: E402
+import functools  # noqa: E402
 import gc  # noqa: E402
 import io  # noqa: E402
 import itertools  # noqa: E402
@@ -65,7 +67,7 @@ from numpy.typing import NDArray  # noqa: E402
 from companion import cli, features  # noqa: E402
 from companion.detector import Segment, Steps  # noqa: E402
 from companion.interaction import DetectionPath  # noqa: E402
-from companion.lstm import NetworkWeights, StreamingLstm  # noqa: E402
+from companion.lstm import NetworkWeights, Runtime, StreamingLstm  # noqa: E402
 from companion.model import Model, load_model  # noqa: E402
 from companion.pipeline import FeatureBatch, FeaturePipeline, to_tid  # noqa: E402
 from companion.profile import Profile, load_profile  # noqa: E402
@@ -263,9 +265,10 @@ def torch_chunks(net: Any, chunks: Chunks) -> tuple[Array, float, int]:
     return p, seconds, len(p)
 
 
-def numpy_chunks(weights: NetworkWeights, chunks: Chunks) -> tuple[Array, float, int]:
-    """Ours: :meth:`StreamingLstm.run` on each chunk."""
-    lstm = StreamingLstm(weights)
+def numpy_chunks(weights: NetworkWeights, chunks: Chunks,
+                 runtime: Runtime = "auto") -> tuple[Array, float, int]:
+    """Ours: :meth:`StreamingLstm.run` on each chunk (``runtime="numpy"``: numpy only)."""
+    lstm = StreamingLstm(weights, runtime=runtime)
     probs: list[NDArray[Any]] = []
     t0 = time.perf_counter()
     for x, start in chunks:
@@ -424,11 +427,13 @@ def table2(air: Profile, base: Profile, model: Model, log: Path, t1: dict[str, A
     blocks, dense = network_inputs(model, pulled_batches(air, base, [model], list(read_tlog(log))), dense_max)
     net, w = torch_net(model.weights), model.weights
     ways: dict[str, tuple[str, Way, Any, Chunks, bool]] = {
-        "ours": ("ours: numpy, 1 step / 10 TID samples, chunks of a pull", numpy_chunks, w, blocks, True),
+        "ours": ("ours: 1 step / 10 TID samples, chunks of a pull", numpy_chunks, w, blocks, True),
+        "npc": ("numpy only, chunks of a pull", functools.partial(numpy_chunks, runtime="numpy"), w, blocks,
+                True),
         "np1": ("numpy, 1 step per call, block means", numpy_steps, w, blocks, True),
         "t1": ("torch eager nn.LSTM, 1 step per call, block means", torch_steps, net, blocks, True),
         "tc": ("torch eager nn.LSTM, chunks of a pull, block means", torch_chunks, net, blocks, True),
-        "np1k": ("numpy (ours) at 1 kHz, 1 step per TID sample", numpy_chunks, w, dense, False),
+        "np1k": ("ours at 1 kHz, 1 step per TID sample", numpy_chunks, w, dense, False),
         "t1k": ("torch eager nn.LSTM, 1 step per call at 1 kHz (naive)", torch_steps, net, dense, False),
     }
     seconds: dict[str, list[float]] = defaultdict(list)
@@ -458,7 +463,8 @@ def table2(air: Profile, base: Profile, model: Model, log: Path, t1: dict[str, A
         tid_us = step_us * steps[key] / samples if decimated else step_us
         print(f"| {label:58s} | {tid_us:17.2f} | {step_us:11.1f} | {tid_us / det_us:19.1f}× | "
               f"{step_us / ours_step:13.1f}× |")
-    for a, b in (("ours", "t1"), ("np1", "t1"), ("ours", "tc"), ("np1k", "t1k")):
+    print(f"ours: the network runs in {StreamingLstm(w).runtime}")
+    for a, b in (("ours", "t1"), ("npc", "t1"), ("np1", "t1"), ("ours", "tc"), ("np1k", "t1k")):
         print(f"max |ΔP| {ways[a][0]} vs {ways[b][0]}: {np.max(np.abs(probs[a] - probs[b])):.1e}")
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.decision import Decision
-from companion.lstm import StreamingLstm
+from companion.lstm import Runtime, StreamingLstm
 from companion.model import Model
 from companion.pipeline import FeatureBatch
 
@@ -137,15 +137,16 @@ class Detection:
 class Detector:
     """One model, streaming: :meth:`push` each FeatureBatch, get the detections it completes.
 
-    ``threshold`` and ``persistence_s`` override the card's decision rule.
+    ``threshold`` and ``persistence_s`` override the card's decision rule; ``network``: what
+    runs the network (:class:`~companion.lstm.StreamingLstm`'s ``runtime``).
     """
 
     def __init__(self, model: Model, *, threshold: float | None = None,
-                 persistence_s: float | None = None) -> None:
+                 persistence_s: float | None = None, network: Runtime = "auto") -> None:
         c = model.card
         self.model = model
         self.steps = Steps(c.features, c.decimation)
-        self.lstm = StreamingLstm(model.weights)
+        self.lstm = StreamingLstm(model.weights, runtime=network)
         self._mean = np.asarray(c.mean)
         self._inv_std = 1.0 / np.asarray(c.std)
         pers = c.persistence_s if persistence_s is None else persistence_s

@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 
 from companion.detector import Detector
 from companion.errors import ModelError
+from companion.lstm import Runtime
 from companion.messages import Received
 from companion.model import Model
 from companion.pipeline import FeatureBatch, FeaturePipeline
@@ -51,8 +52,8 @@ class Finding:
 
 
 class _Tracked:
-    def __init__(self, model: Model) -> None:
-        self.detector = Detector(model)
+    def __init__(self, model: Model, network: Runtime) -> None:
+        self.detector = Detector(model, network=network)
         self.detector.trace = []
         self.run_start_us = math.nan
         self.pulled: list[tuple[Array, Array]] = []  # (step times, P) since the last pull began
@@ -124,11 +125,12 @@ class DetectionPath:
     """Telemetry → findings, for one airframe and one or more models (one per ISP).
 
     Every model must have been trained in the TID that ``base`` defines, at the same TID rate,
-    with the same transform variants (:class:`ModelError` otherwise).
+    with the same transform variants (:class:`ModelError` otherwise). ``network``: what runs the
+    networks (``"auto"``: onnxruntime for long chunks where installed; ``"numpy"``).
     """
 
     def __init__(self, airframe: Profile, base: Profile, models: Sequence[Model], *,
-                 extra_features: Iterable[str] = ()) -> None:
+                 extra_features: Iterable[str] = (), network: Runtime = "auto") -> None:
         if not models:
             raise ValueError("DetectionPath needs at least one model")
         first = models[0].card
@@ -152,7 +154,7 @@ class DetectionPath:
                                         dict(first.tid_variants),  # type: ignore[arg-type]
                                         tid_features=wanted)
         self.features = self.pipeline.tid_names
-        self._tracked = [_Tracked(m) for m in models]
+        self._tracked = [_Tracked(m, network) for m in models]
         self._arrivals = _Arrivals()
         self._reset_for: int | None = None
         self.samples = 0  # TID samples processed
@@ -174,6 +176,11 @@ class DetectionPath:
     def last_p(self) -> dict[str, float]:
         """The last probability of each model, by ISP (NaN before its first step)."""
         return {t.detector.model.card.isp: t.detector.last_p for t in self._tracked}
+
+    @property
+    def runtimes(self) -> dict[str, str]:
+        """What runs each model's network, by ISP, in words (:attr:`StreamingLstm.runtime`)."""
+        return {t.detector.model.card.isp: t.detector.lstm.runtime for t in self._tracked}
 
     @property
     def last_steps(self) -> dict[str, tuple[Array, Array]]:

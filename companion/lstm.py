@@ -15,15 +15,24 @@ projections of each layer, the dense layers) as one matrix product per chunk; on
 of the σ gates (i, f, o) are stored halved, so that one ``tanh`` over z gives every gate
 (σ(z) = (1 + tanh(z/2)) / 2; halving is exact in floating point), and each step works in
 preallocated buffers: a step is one matrix-vector product and ten array operations per layer
-(bench/pipeline.py times it). Pure: no torch, no I/O.
+(bench/pipeline.py times it).
+
+Chunks of :data:`companion.onnxnet.MIN_STEPS` steps or more go to onnxruntime where it is
+installed (:mod:`companion.onnxnet`: the same network built from the same weights, 2.5× faster
+a step on a long chunk, 1.6× on a pull's five steps); both read and write the one state, so a
+chunk may go either way. ``runtime="numpy"`` keeps every chunk in numpy. No torch, no I/O.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from companion.onnxnet import OrtNetwork
 
 Array = NDArray[np.floating]
 
@@ -72,10 +81,19 @@ def _sigmoid(z: Array) -> Array:
     return out
 
 
-class StreamingLstm:
-    """The network with its state carried from call to call; :meth:`reset` zeroes it."""
+Runtime = Literal["auto", "numpy"]
 
-    def __init__(self, weights: NetworkWeights, dtype: type[np.floating] = np.float32) -> None:
+
+class StreamingLstm:
+    """The network with its state carried from call to call; :meth:`reset` zeroes it.
+
+    ``runtime``: ``"auto"`` (long chunks in onnxruntime where it is installed and the dtype is
+    float32, the others in numpy; :attr:`runtime` says which) or ``"numpy"`` (every chunk)."""
+
+    def __init__(self, weights: NetworkWeights, dtype: type[np.floating] = np.float32,
+                 runtime: Runtime = "auto") -> None:
+        if runtime not in ("auto", "numpy"):
+            raise ValueError(f"runtime {runtime!r}: expected 'auto' or 'numpy'")
         self.dtype = np.dtype(dtype)
         self.w = weights.astype(self.dtype)
         # transposed copies, so that a chunk (n × in) multiplies from the left, with the rows
@@ -90,6 +108,15 @@ class StreamingLstm:
         self._out_t = np.ascontiguousarray(self.w.out_weight.T)
         self.h = [np.zeros(lw.hidden, self.dtype) for lw in self.w.layers]
         self.c = [np.zeros(lw.hidden, self.dtype) for lw in self.w.layers]
+        self._ort: OrtNetwork | None = None
+        self._min_ort = 0
+        #: which runtime runs the chunks, in words (for the log and the bench)
+        self.runtime = "numpy"
+        if runtime == "auto" and self.dtype == np.float32:
+            from companion import onnxnet  # imported here: it imports this module
+
+            self._ort, self.runtime = onnxnet.session_for(weights)
+            self._min_ort = onnxnet.MIN_STEPS
 
     @property
     def n_inputs(self) -> int:
@@ -110,6 +137,8 @@ class StreamingLstm:
         seq = np.asarray(x, self.dtype)
         if seq.ndim != 2 or seq.shape[1] != self.n_inputs:
             raise ValueError(f"expected samples of shape (n, {self.n_inputs}), got {seq.shape}")
+        if self._ort is not None and seq.shape[0] >= self._min_ort:
+            return self._ort.run(np.ascontiguousarray(seq), self.h, self.c)
         for layer in range(len(self.w.layers)):
             seq = self._layer(layer, seq)
         dense = np.maximum(seq @ self._dense_t + self.w.dense_bias, 0.0)

@@ -164,6 +164,7 @@ def replay(path: DetectionPath, reader: TlogReader, *, out: TextIO | None = None
         "detections": counts, "duration_s": round(duration, 3), "seconds": round(seconds, 3),
         "speed": round(duration / seconds, 1) if seconds > 0 else None,
         "hover": path.declared_at_us is not None,
+        "network": path.runtimes,
         "aligner": {"duplicate": st.duplicate, "reordered": st.reordered, "late": st.late,
                     "gaps": st.gaps, "reboots": st.reboots},
         "other_senders": path.pipeline.binding.ignored,
@@ -329,6 +330,9 @@ def register(subparsers: argparse._SubParsersAction[Any]) -> None:
     p.add_argument("--threshold", type=_threshold, metavar="P",
                    help="override every model's decision threshold")
     p.add_argument("--plot", metavar="OUT.png", help="draw the features and the decision over time")
+    p.add_argument("--network", choices=("auto", "numpy"), default="auto",
+                   help="what runs the detector networks: auto (onnxruntime for long chunks where it "
+                        "is installed; default) or numpy")
     p.set_defaults(func=_cmd_replay)
 
 
@@ -351,7 +355,8 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     air, base = load_profile(args.airframe), load_profile(args.base)
     models = [with_threshold(load_model(m), args.threshold) for m in args.model]
     try:
-        path = DetectionPath(air, base, models, extra_features=_PLOTTED if plot_to is not None else ())
+        path = DetectionPath(air, base, models, extra_features=_PLOTTED if plot_to is not None else (),
+                             network=args.network)
     except ValueError as exc:  # pragma: no cover - argparse requires at least one --model
         raise ModelError(args.model[0], str(exc)) from exc
     reader = read_tlog(args.log)

@@ -75,6 +75,10 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     p.add_argument("--no-read-pacing", action="store_true", default=_env("NO_READ_PACING") == "1",
                    help="read every UDP datagram as it comes (default: between pulls, leave the socket "
                         "unread until the datagram that can complete the next one; less CPU)")
+    p.add_argument("--network", choices=("auto", "numpy"), default=_env("NETWORK", "auto") or "auto",
+                   help="what runs the detector networks: auto (onnxruntime for a pull's chunk where "
+                        "it is installed, numpy otherwise; default) or numpy (about 40 MB less memory, "
+                        "more CPU)")
     p.set_defaults(func=_cmd_run, run_parser=p)
 
     r = sub.add_parser("record", help="record a live MAVLink link into a .tlog")
@@ -119,7 +123,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                         system_id=args.system_id, target_system=args.target_system,
                         status_file=Path(args.status_file) if args.status_file else None,
                         signing_key=signing_key, echo=args.log_format,
-                        pace_reads=not args.no_read_pacing)
+                        pace_reads=not args.no_read_pacing, network=args.network)
     service = Service(cfg)
     print(f"handover-companion: {vehicle} on {args.connection}, models "
           f"{', '.join(m.card.isp for m in loaded)}, events in {args.events_dir}"

@@ -67,6 +67,7 @@ from companion.link import (
     StreamRequest,
     msg_id_of,
 )
+from companion.lstm import Runtime
 from companion.messages import (
     MAV_CMD_DO_GRIPPER,
     MAV_CMD_DO_REPOSITION,
@@ -150,6 +151,9 @@ class ServiceConfig:
     # between pulls, leave the socket unread until the datagram that can complete the next one
     # (DetectionPath.not_due_before); False: read every datagram as it comes
     pace_reads: bool = True
+    # what runs the detector networks: "auto" (onnxruntime for chunks of 3+ steps where it is
+    # installed, numpy below) or "numpy" (every chunk; 40 MB less resident memory)
+    network: Runtime = "auto"
 
     def link_config(self) -> LinkConfig:
         if self.link is not None:
@@ -202,7 +206,7 @@ class Service:
         self.config = config
         self.name = config.vehicle or config.airframe.name
         self.check()
-        self.path = DetectionPath(config.airframe, config.base, config.models)
+        self.path = DetectionPath(config.airframe, config.base, config.models, network=config.network)
         self.log = EventLog(config.events_dir, vehicle=self.name)
         self.link = link or Link(config.link_config())
         self.notifier = notifier or Notifier()
@@ -256,6 +260,7 @@ class Service:
         self.emit("started", {"vehicle": self.name, "airframe": self.config.airframe.name,
                               "connection": self.config.connection,
                               "models": [m.card.isp for m in self.config.models],
+                              "network": self.path.runtimes,
                               "dry_run": self.config.dry_run, "enabled": self.enabled,
                               "pid": os.getpid(), "previous_run": previous_run},
                   severity="warning" if crashed else "notice",

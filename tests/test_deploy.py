@@ -516,7 +516,8 @@ def test_dockerignore_sends_only_what_the_image_needs() -> None:
 def test_runtime_dependencies_have_no_training_or_dev_packages() -> None:
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
     names = {re.split(r"[<>=!~ \[;]", d, maxsplit=1)[0].lower() for d in project["dependencies"]}
-    assert names == {"numpy", "scipy", "pyyaml", "pymavlink", "safetensors", "pyserial", "aiomqtt"}
+    assert names == {"numpy", "scipy", "pyyaml", "pymavlink", "safetensors", "pyserial", "aiomqtt",
+                     "onnxruntime"}
     assert "torch" in " ".join(project["optional-dependencies"]["train"])
 
 
