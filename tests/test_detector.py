@@ -16,23 +16,13 @@ from companion.profile import load_profile
 
 torch = pytest.importorskip("torch")
 
+from nets import saturating_net as _net  # noqa: E402
+from nets import torch_p as _torch_p  # noqa: E402
+
 from companion.train.net import Net  # noqa: E402  (needs torch)
 
 BASE = load_profile(Path(__file__).resolve().parent.parent / "airframes" / "qdrone-base.yaml")
 
-
-def _net(n_in: int, arch: Architecture, seed: int = 0) -> Net:
-    torch.manual_seed(seed)
-    net = Net(n_in, arch)
-    with torch.no_grad():  # larger than the default init, so that the gates saturate sometimes
-        for p in net.parameters():
-            p.mul_(2.0)
-    return net.eval()
-
-
-def _torch_p(net: Net, x: np.ndarray) -> np.ndarray:
-    with torch.no_grad():
-        return torch.sigmoid(net(torch.from_numpy(x[None].astype(np.float32))))[0].numpy()
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
