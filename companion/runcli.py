@@ -77,8 +77,8 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
                         "unread until the datagram that can complete the next one; less CPU)")
     p.add_argument("--network", choices=("auto", "numpy"), default=_env("NETWORK", "auto") or "auto",
                    help="what runs the detector networks: auto (onnxruntime for a pull's chunk where "
-                        "it is installed, numpy otherwise; default) or numpy (about 40 MB less memory, "
-                        "more CPU)")
+                        "it is installed, numpy otherwise; default) or numpy (30-40 MB less memory, "
+                        "a little more CPU)")
     p.set_defaults(func=_cmd_run, run_parser=p)
 
     r = sub.add_parser("record", help="record a live MAVLink link into a .tlog")
@@ -101,6 +101,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
                                      ("model", models)) if not v]
     if missing:
         args.run_parser.error(f"the following arguments are required: {', '.join(missing)}")
+    # argparse checks the choices of what is typed, not of a default from the environment
+    for option, var, choices in (("log_format", "LOG_FORMAT", ("text", "json")),
+                                 ("network", "NETWORK", ("auto", "numpy"))):
+        if getattr(args, option) not in choices:
+            args.run_parser.error(f"HANDOVER_{var}={getattr(args, option)!r}: expected one of "
+                                  f"{', '.join(choices)}")
     airframe = load_profile(args.airframe)
     base = load_profile(args.base or _default_base())
     loaded = tuple(load_model(m) for m in models)

@@ -103,3 +103,11 @@ def test_mistakes_give_one_clear_line_and_a_nonzero_exit(tmp_path: Path) -> None
         assert p.returncode != 0, argv
         assert expected in p.stderr, (argv, p.stderr)
         assert "Traceback" not in p.stderr, p.stderr
+    # a bad value from the environment (the systemd env file) is named as such
+    run = ["run", "--connection", "udpin:127.0.0.1:1", "--airframe", AIR, "--model", MODEL,
+           "--events-dir", str(tmp_path / "e")]
+    for var, value in (("HANDOVER_NETWORK", "gpu"), ("HANDOVER_LOG_FORMAT", "xml")):
+        p = subprocess.run([sys.executable, "-m", "companion.cli", *run], cwd=ROOT, capture_output=True,
+                           text=True, timeout=60, env={**env, var: value})
+        assert p.returncode == 2 and f"{var}='{value}'" in p.stderr, p.stderr
+        assert "Traceback" not in p.stderr, p.stderr
