@@ -9,7 +9,7 @@ a chunk of 60 steps 24 µs a step against numpy's 62, a pull's chunk of 5 steps 
 :class:`OrtNetwork` and keeps the others; both read and write the same state.
 
 The graph is built from :class:`~companion.lstm.NetworkWeights` when a model is loaded, so the
-safetensors file stays the only copy of the weights: two ONNX ``LSTM`` nodes (the gates
+safetensors file stays the only copy of the weights: one ONNX ``LSTM`` node a layer (the gates
 reordered from torch's i, f, g, o to ONNX's i, o, f, c; torch's one bias as ``Wb``, ``Rb``
 zero), a ``MatMul`` + ``Add`` + ``Relu`` dense layer and a ``MatMul`` + ``Add`` + ``Sigmoid``
 output. Its ``ModelProto`` is written here in protobuf's wire format (:func:`model_bytes`,
@@ -179,14 +179,14 @@ def session_for(weights: NetworkWeights) -> tuple[OrtNetwork | None, str]:
     opts.intra_op_num_threads = 1  # one core: the service's budget, and the bench's rule
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    # no memory arena: 5 MB a session instead of 14 (measured), one per model; a pull's chunk
-    # runs as fast, a replay's long chunk about 7 % slower
+    # no memory arena (in a bare process 5 MB a session instead of 14, one session a model); a
+    # pull's chunk runs as fast, a replay's long chunk about 7 % slower
     opts.enable_cpu_mem_arena = False
     opts.enable_mem_pattern = False
     opts.log_severity_level = 3  # errors only: its warnings would go to stderr, not our log
     try:
         session = ort.InferenceSession(model_bytes(weights), opts, providers=["CPUExecutionProvider"])
-    except Exception as exc:
+    except Exception as exc:  # whatever the runtime cannot do, numpy still can: say why
         return None, f"numpy (onnxruntime {ort.__version__} could not load the network: {exc})"
     runtime = f"onnxruntime {ort.__version__} for chunks of {MIN_STEPS}+ steps"
     return OrtNetwork(session, len(weights.layers)), runtime

@@ -72,6 +72,16 @@ def test_onnxruntime_gives_torch_s_probabilities_in_chunks_of_any_size_sharing_n
     assert np.max(np.abs(got - ref)) < 1e-5
 
 
+@pytest.mark.parametrize("sizes", [(16,), (12, 8, 6)])
+def test_any_number_of_layers_runs_in_onnxruntime_as_in_torch(sizes: tuple[int, ...]) -> None:
+    net = _net(4, Architecture(sizes, 5, 0.0), seed=7)
+    x = np.random.default_rng(8).normal(0.0, 2.0, (90, 4))
+    lstm = StreamingLstm(net.export())
+    assert lstm.runtime.startswith("onnxruntime")
+    got = np.concatenate([lstm.run(x[a:b]) for a, b in _chunks(len(x), seed=9)])
+    assert np.max(np.abs(got - _torch_p(net, x))) < 1e-5
+
+
 def test_a_reset_zeroes_the_state_onnxruntime_reads() -> None:
     lstm = StreamingLstm(_net(3, Architecture((200, 100), 50, 0.2), seed=3).export())
     x = np.random.default_rng(4).normal(0.0, 1.5, (40, 3)).astype(np.float32)
