@@ -36,7 +36,7 @@ if TYPE_CHECKING:
 
 Array = NDArray[np.floating]
 
-__all__ = ["LayerWeights", "NetworkWeights", "StreamingLstm"]
+__all__ = ["RUNTIMES", "LayerWeights", "NetworkWeights", "Runtime", "StreamingLstm"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,6 +82,8 @@ def _sigmoid(z: Array) -> Array:
 
 
 Runtime = Literal["auto", "numpy"]
+RUNTIMES: tuple[Runtime, ...] = ("auto", "numpy")
+"""The values of ``runtime`` (the command lines' ``--network``)."""
 
 
 class StreamingLstm:
@@ -92,8 +94,8 @@ class StreamingLstm:
 
     def __init__(self, weights: NetworkWeights, dtype: type[np.floating] = np.float32,
                  runtime: Runtime = "auto") -> None:
-        if runtime not in ("auto", "numpy"):
-            raise ValueError(f"runtime {runtime!r}: expected 'auto' or 'numpy'")
+        if runtime not in RUNTIMES:
+            raise ValueError(f"runtime {runtime!r}: expected one of {', '.join(RUNTIMES)}")
         self.dtype = np.dtype(dtype)
         self.w = weights.astype(self.dtype)
         # transposed copies, so that a chunk (n × in) multiplies from the left, with the rows
@@ -115,7 +117,7 @@ class StreamingLstm:
         if runtime == "auto" and self.dtype == np.float32:
             from companion import onnxnet  # imported here: it imports this module
 
-            self._ort, self.runtime = onnxnet.session_for(weights)
+            self._ort, self.runtime = onnxnet.session_for(self.w)
             self._min_ort = onnxnet.MIN_STEPS
 
     @property

@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.errors import ConfigError, ModelError
+from companion.lstm import RUNTIMES
 
 if TYPE_CHECKING:
     from companion.interaction import DetectionPath, Finding
@@ -330,7 +331,7 @@ def register(subparsers: argparse._SubParsersAction[Any]) -> None:
     p.add_argument("--threshold", type=_threshold, metavar="P",
                    help="override every model's decision threshold")
     p.add_argument("--plot", metavar="OUT.png", help="draw the features and the decision over time")
-    p.add_argument("--network", choices=("auto", "numpy"), default="auto",
+    p.add_argument("--network", choices=RUNTIMES, default="auto",
                    help="what runs the detector networks: auto (onnxruntime for long chunks where it "
                         "is installed; default) or numpy")
     p.set_defaults(func=_cmd_replay)

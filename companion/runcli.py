@@ -23,8 +23,13 @@ from pathlib import Path
 from typing import Any
 
 from companion.errors import ConfigError
+from companion.lstm import RUNTIMES
 
 __all__ = ["register"]
+
+_ENV_CHOICES: dict[str, tuple[str, tuple[str, ...]]] = {
+    "log_format": ("LOG_FORMAT", ("text", "json")), "network": ("NETWORK", RUNTIMES)}
+"""Options with choices whose default may come from the environment: dest → (variable, choices)."""
 
 
 def _env(name: str, default: str | None = None) -> str | None:
@@ -70,12 +75,12 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     p.add_argument("--signing-key-file", default=_env("SIGNING_KEY_FILE"),
                    help="MAVLink 2 signing key (64 hex digits or a passphrase): sign what we send, "
                         "drop every unsigned packet")
-    p.add_argument("--log-format", choices=("text", "json"), default=_env("LOG_FORMAT", "text"),
+    p.add_argument("--log-format", choices=_ENV_CHOICES["log_format"][1], default=_env("LOG_FORMAT", "text"),
                    help="how events are printed on stdout (default text)")
     p.add_argument("--no-read-pacing", action="store_true", default=_env("NO_READ_PACING") == "1",
                    help="read every UDP datagram as it comes (default: between pulls, leave the socket "
                         "unread until the datagram that can complete the next one; less CPU)")
-    p.add_argument("--network", choices=("auto", "numpy"), default=_env("NETWORK", "auto") or "auto",
+    p.add_argument("--network", choices=_ENV_CHOICES["network"][1], default=_env("NETWORK", "auto") or "auto",
                    help="what runs the detector networks: auto (onnxruntime for a pull's chunk where "
                         "it is installed, numpy otherwise; default) or numpy (30-40 MB less memory, "
                         "a little more CPU)")
@@ -102,8 +107,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if missing:
         args.run_parser.error(f"the following arguments are required: {', '.join(missing)}")
     # argparse checks the choices of what is typed, not of a default from the environment
-    for option, var, choices in (("log_format", "LOG_FORMAT", ("text", "json")),
-                                 ("network", "NETWORK", ("auto", "numpy"))):
+    for option, (var, choices) in _ENV_CHOICES.items():
         if getattr(args, option) not in choices:
             args.run_parser.error(f"HANDOVER_{var}={getattr(args, option)!r}: expected one of "
                                   f"{', '.join(choices)}")

@@ -152,7 +152,7 @@ class ServiceConfig:
     # (DetectionPath.not_due_before); False: read every datagram as it comes
     pace_reads: bool = True
     # what runs the detector networks: "auto" (onnxruntime for chunks of 3+ steps where it is
-    # installed, numpy below) or "numpy" (every chunk; 40 MB less resident memory)
+    # installed, numpy below) or "numpy" (every chunk; 30-40 MB less resident memory)
     network: Runtime = "auto"
 
     def link_config(self) -> LinkConfig:
@@ -355,9 +355,11 @@ class Service:
 
     def _messages(self, batch: list[tuple[float, Received]]) -> None:
         path = self.path
+        pace = self.config.pace_reads
         for mono, rx in batch:
+            arrived = mono if pace else None  # the arrival times serve paced reads only
             self._observe(mono, rx)
-            path.push(rx, mono)
+            path.push(rx, arrived)
         if path.pull_due():
             for f in path.pull():
                 self._found(f)
