@@ -157,6 +157,7 @@ class DetectionPath:
         self._tracked = [_Tracked(m, network) for m in models]
         self._arrivals = _Arrivals()
         self._reset_for: int | None = None
+        self._due_cache: tuple[bool, int] | None = None  # see _due
         self.samples = 0  # TID samples processed
         #: the feature batches the last :meth:`pull` processed (read-only; for plots, analysis)
         self.last_batches: list[FeatureBatch] = []
@@ -210,7 +211,16 @@ class DetectionPath:
         as it is complete. The aligner, features and TID then run on blocks instead of on each
         datagram, and no detection comes any later.
         """
-        return self.pipeline.aligner.ready_ticks() >= self._need(self._above())
+        return self.pipeline.aligner.ready_ticks() >= self._due()[1]
+
+    def _due(self) -> tuple[bool, int]:
+        """(:meth:`_above`, :meth:`_need` of it): they change only when the detectors step or
+        reset, so they are worked out once after that, not for every message."""
+        due = self._due_cache
+        if due is None:
+            above = self._above()
+            due = self._due_cache = (above, self._need(above))
+        return due
 
     def _above(self) -> bool:
         """Whether a model's last P is above its threshold (every step is then pulled)."""
@@ -233,10 +243,11 @@ class DetectionPath:
         until the latest of those the link need not be read for the detection's sake (the
         service then lets the socket fill: one wake-up per pull instead of one per datagram).
         """
-        if self._above():
+        above, need = self._due()
+        if above:
             return None  # every step is pulled as it completes
         aligner = self.pipeline.aligner
-        t_need = aligner.tick_time_us(self._need(False))
+        t_need = aligner.tick_time_us(need)
         if t_need is None:
             return None
         latest: float | None = None
@@ -253,6 +264,7 @@ class DetectionPath:
     def pull(self) -> list[Finding]:
         """Process what the pushed messages completed; the detections, in time order."""
         out: list[Finding] = []
+        self._due_cache = None
         self.last_batches = self.pipeline.pull()
         for t in self._tracked:
             t.pulled = []
@@ -271,6 +283,7 @@ class DetectionPath:
 
     def reset(self) -> None:
         """Forget every detector's state."""
+        self._due_cache = None
         for t in self._tracked:
             t.reset()
 

@@ -127,6 +127,7 @@ _IMU_ACC_GYRO_UPDATED = (
 )
 
 _START = re.compile(rb"[\xfd\xfe]")
+_MAGICS = (MAGIC_V1, MAGIC_V2)
 LATE_FRAMES = 16
 """A frame this many sequence numbers behind its sender's newest, or fewer, is counted as out of
 order; further behind, as a jump forward (frames lost)."""
@@ -419,13 +420,13 @@ def load_signing_key(path: str) -> bytes:
     return hashlib.sha256(text).digest()
 
 
-def _fast(msg_id: int, names: Sequence[str], make: Any) -> tuple[Any, int, Any]:
-    """(struct, CRC extra, tuple → message) for one message, from pymavlink's own tables: its
+def _fast(msg_id: int, names: Sequence[str], make: Any) -> tuple[Any, bytes, Any]:
+    """(struct, CRC extra as one byte, tuple → message) for one message, from pymavlink's own tables: its
     struct (wire order, zero-padded extensions) and the wire index of each named field."""
     cls = mavlink2.mavlink_map[msg_id]
     assert sum(cls.lengths) == len(cls.lengths), f"message {msg_id} has arrays"
     pick = operator.itemgetter(*(cls.orders[cls.fieldnames.index(n)] for n in names))
-    return cls.unpacker, cls.crc_extra, lambda t: make(pick(t))
+    return cls.unpacker, bytes((cls.crc_extra,)), lambda t: make(pick(t))
 
 
 def _imu(v: tuple[Any, ...]) -> Message | None:
@@ -434,7 +435,7 @@ def _imu(v: tuple[Any, ...]) -> Message | None:
     return HighresImu(v[0], v[1], v[2], v[3], v[4], v[5], v[6])
 
 
-_FAST: dict[int, tuple[Any, int, Any]] = {
+_FAST: dict[int, tuple[Any, bytes, Any]] = {
     MSG_ID_HEARTBEAT: _fast(MSG_ID_HEARTBEAT, (
         "type", "autopilot", "base_mode", "custom_mode", "system_status"), lambda v: Heartbeat(*v)),
     MSG_ID_ATTITUDE: _fast(MSG_ID_ATTITUDE, (
@@ -526,13 +527,14 @@ class FrameDecoder:
         end = len(frame) - _CHECKSUM
         if frame[1] != end - hl:
             return Skipped.CORRUPT
-        if _CRC(bytes(frame[1:end]) + bytes((extra,)), 0xFFFF) != frame[end] | frame[end + 1] << 8:
+        if _CRC(extra, _CRC(frame[1:end], 0xFFFF)) != frame[end] | frame[end + 1] << 8:
             return Skipped.CORRUPT
         size = unpacker.size
-        payload = bytes(frame[hl:end])
-        if len(payload) < size:
-            payload += bytes(size - len(payload))  # MAVLink 2 drops trailing zeros
-        message = make(unpacker.unpack(payload[:size]))
+        if end - hl >= size:
+            values = unpacker.unpack_from(frame, hl)
+        else:  # MAVLink 2 drops trailing zeros
+            values = unpacker.unpack(bytes(frame[hl:end]) + bytes(size - (end - hl)))
+        message = make(values)
         if message is None:
             return Skipped.OTHER
         return Received(src[0], src[1], message)
@@ -600,6 +602,9 @@ class Parser:
         self._out_of_order = 0
         #: set to a list to collect the bytes of every accepted frame (``companion record``)
         self.frames: list[bytes] | None = None
+        # a datagram that is one whole frame skips the search (decoding it twice, where it is
+        # not a message, is harmless only without signing: a signature check moves its clock)
+        self._whole = self._one_frame if signing_key is None else None
 
     @property
     def stats(self) -> ParserStats:
@@ -633,6 +638,10 @@ class Parser:
         ``sequence=False``: leave these frames out of the sequence counts (``lost``,
         ``duplicates``, ``out_of_order``): bytes from someone who may claim a sender's ids."""
         buf = self._buf
+        if not buf and self._whole is not None:
+            got = self._whole(data, sequence)
+            if got is not None:
+                return got
         buf += data
         self._fed += len(data)
         n = len(buf)
@@ -694,7 +703,35 @@ class Parser:
         self._offset += pos
         return out
 
-    def _sequence(self, buf: bytearray, pos: int) -> None:
+    def _one_frame(self, data: bytes | bytearray | memoryview, sequence: bool) -> list[Received] | None:
+        """:meth:`feed` for ``data`` that is exactly one frame of a message, with nothing held
+        back (a UDP datagram from an autopilot: one frame each); None: anything else, which
+        the general loop then handles. The same counts, sequence and tap as the loop."""
+        n = len(data)
+        if n < _HEADER_V1 + _CHECKSUM or data[0] not in _MAGICS:
+            return None
+        frame = data if isinstance(data, bytes) else bytes(data)
+        if frame_length(frame, 0) != n:
+            return None
+        result = self._decoder.decode(frame)
+        if isinstance(result, Received):
+            self._messages += 1
+            out = [result]
+        elif result is Skipped.OTHER:
+            self._other += 1
+            out = []
+        else:
+            return None  # corrupt, unknown or unsigned: counted (and decoded again) by the loop
+        self._fed += n
+        self._corrupt_until = 0
+        if sequence:
+            self._sequence(frame, 0)
+        if self.frames is not None:
+            self.frames.append(frame)
+        self._offset += n
+        return out
+
+    def _sequence(self, buf: bytes | bytearray, pos: int) -> None:
         """Count a gap, a duplicate or a late frame in the sequence of the frame at ``pos``."""
         if buf[pos] == MAGIC_V2:
             seq, key = buf[pos + 4], (buf[pos + 5], buf[pos + 6])

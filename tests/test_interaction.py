@@ -21,27 +21,33 @@ BASE = load_profile(ROOT / "airframes" / "qdrone-base.yaml")
 HEXA = load_profile(ROOT / "airframes" / "f550-hexa.yaml")
 
 
-def _run(models: list[str], scenario: str, seed: int, *, batched: bool) -> tuple[list[Finding], int]:
+def _run(models: list[str], scenario: str, seed: int, *,
+         batched: bool) -> tuple[list[Finding], int, list[int]]:
+    """(findings, pulls, the index of the message after which each finding came)."""
     path = DetectionPath(HEXA, BASE, [load_model(ROOT / "models" / m) for m in models])
     r = simulate(HEXA, scenario, seed, duration_s=16.0, count=2)
     found: list[Finding] = []
+    after: list[int] = []
     pulls = 0
-    for _, m in r.messages:
+    for i, (_, m) in enumerate(r.messages):
         path.push(Received(1, 1, m))
         if not batched or path.pull_due():
             pulls += 1
-            found.extend(path.pull())
-    return found, pulls
+            got = path.pull()
+            found.extend(got)
+            after.extend([i] * len(got))
+    return found, pulls, after
 
 
 @pytest.mark.parametrize(("models", "scenario", "seed"), [
     (["sdp"], "sdp", 0), (["cddp"], "cddp", 2), (["sdp", "syt"], "syt", 1)])
 def test_pulling_when_due_finds_the_same_detections_as_pulling_on_every_message(
         models: list[str], scenario: str, seed: int) -> None:
-    every, n_every = _run(models, scenario, seed, batched=False)
-    due, n_due = _run(models, scenario, seed, batched=True)
+    every, n_every, when_every = _run(models, scenario, seed, batched=False)
+    due, n_due, when_due = _run(models, scenario, seed, batched=True)
     assert every, "the scenario should be detected"
     assert [(f.isp, f.time_us, f.onset_us) for f in due] == [(f.isp, f.time_us, f.onset_us) for f in every]
+    assert when_due == when_every  # each found after the same message: none later
     assert [f.p for f in due] == pytest.approx([f.p for f in every], abs=1e-6)
     assert n_due * 10 < n_every  # and with far fewer pulls
 

@@ -167,6 +167,27 @@ def test_random_chunks_give_the_same_messages_as_one_feed() -> None:
     assert len(whole) == len(SAMPLES) * 20
 
 
+def test_datagrams_of_one_frame_each_parse_as_the_same_bytes_fed_at_once() -> None:
+    # A UDP autopilot sends one frame a datagram, which the parser takes without searching
+    # them: the messages, counts, sequence and tap must be what the general loop gives.
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    other = mavlink2.MAVLink_sys_status_message(*([0] * 13)).pack(mav)
+    frames = stream(SAMPLES * 4)
+    corrupt = bytearray(frames[3])
+    corrupt[-1] ^= 0xFF
+    datagrams = [*frames[:3], bytes(corrupt), other, v2_frame_unknown_id(0x012345, b"\x01\x02"),
+                 *frames[4:9], frames[8], frames[12], b"\x00garbage", frames[9] + frames[10], *frames[11:]]
+    whole, apart = link.Parser(), link.Parser()
+    whole.frames, apart.frames = [], []
+    want = whole.feed(b"".join(datagrams))
+    got = [r for d in datagrams for r in apart.feed(d)]
+    assert got == want
+    assert apart.stats == whole.stats
+    assert apart.frames == whole.frames
+    assert apart.stats.duplicates and apart.stats.lost and apart.stats.corrupt == 1  # all three seen
+    assert apart.stats.other == 1 and apart.stats.unknown_id == 1
+
+
 def test_messages_from_several_senders_keep_their_ids() -> None:
     data = b"".join(a + b for a, b in zip(stream(SAMPLES, 1, 1), stream(SAMPLES, 255, 190), strict=True))
     out, _ = parse_all(data)
