@@ -604,7 +604,7 @@ class Parser:
         self.frames: list[bytes] | None = None
         # a datagram that is one whole frame skips the search (decoding it twice, where it is
         # not a message, is harmless only without signing: a signature check moves its clock)
-        self._whole = self._one_frame if signing_key is None else None
+        self._whole_frames = signing_key is None
 
     @property
     def stats(self) -> ParserStats:
@@ -638,8 +638,8 @@ class Parser:
         ``sequence=False``: leave these frames out of the sequence counts (``lost``,
         ``duplicates``, ``out_of_order``): bytes from someone who may claim a sender's ids."""
         buf = self._buf
-        if not buf and self._whole is not None:
-            got = self._whole(data, sequence)
+        if not buf and self._whole_frames:
+            got = self._one_frame(data, sequence)
             if got is not None:
                 return got
         buf += data

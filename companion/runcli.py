@@ -27,14 +27,21 @@ from companion.lstm import RUNTIMES
 
 __all__ = ["register"]
 
-_ENV_CHOICES: dict[str, tuple[str, tuple[str, ...]]] = {
-    "log_format": ("LOG_FORMAT", ("text", "json")), "network": ("NETWORK", RUNTIMES)}
-"""Options with choices whose default may come from the environment: dest → (variable, choices)."""
+_ENV_CHOICES: dict[str, tuple[str, tuple[str, ...], str]] = {
+    "log_format": ("LOG_FORMAT", ("text", "json"), "text"), "network": ("NETWORK", RUNTIMES, "auto")}
+"""Options with choices whose default may come from the environment: dest → (variable after
+``HANDOVER_``, choices, default)."""
 
 
 def _env(name: str, default: str | None = None) -> str | None:
     v = os.environ.get(f"HANDOVER_{name}")
     return v if v not in (None, "") else default
+
+
+def _choice(dest: str) -> dict[str, Any]:
+    """``choices`` and ``default`` (the environment's, else the built-in one) of ``dest``."""
+    var, choices, default = _ENV_CHOICES[dest]
+    return {"choices": choices, "default": _env(var, default)}
 
 
 def _default_events_dir() -> str:
@@ -75,12 +82,12 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     p.add_argument("--signing-key-file", default=_env("SIGNING_KEY_FILE"),
                    help="MAVLink 2 signing key (64 hex digits or a passphrase): sign what we send, "
                         "drop every unsigned packet")
-    p.add_argument("--log-format", choices=_ENV_CHOICES["log_format"][1], default=_env("LOG_FORMAT", "text"),
+    p.add_argument("--log-format", **_choice("log_format"),
                    help="how events are printed on stdout (default text)")
     p.add_argument("--no-read-pacing", action="store_true", default=_env("NO_READ_PACING") == "1",
                    help="read every UDP datagram as it comes (default: between pulls, leave the socket "
                         "unread until the datagram that can complete the next one; less CPU)")
-    p.add_argument("--network", choices=_ENV_CHOICES["network"][1], default=_env("NETWORK", "auto") or "auto",
+    p.add_argument("--network", **_choice("network"),
                    help="what runs the detector networks: auto (onnxruntime for a pull's chunk where "
                         "it is installed, numpy otherwise; default) or numpy (30-40 MB less memory, "
                         "a little more CPU)")
@@ -107,7 +114,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if missing:
         args.run_parser.error(f"the following arguments are required: {', '.join(missing)}")
     # argparse checks the choices of what is typed, not of a default from the environment
-    for option, (var, choices) in _ENV_CHOICES.items():
+    for option, (var, choices, _) in _ENV_CHOICES.items():
         if getattr(args, option) not in choices:
             args.run_parser.error(f"HANDOVER_{var}={getattr(args, option)!r}: expected one of "
                                   f"{', '.join(choices)}")
