@@ -34,6 +34,7 @@ Defined outcomes (each counted in :class:`AlignerStats`, the structural ones als
 from __future__ import annotations
 
 import math
+import operator
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -71,6 +72,7 @@ LIMITS: dict[str, dict[str, float]] = {
 # the same, as (index in the stream's values, limit) pairs
 _LIMITS = {s: tuple((STREAM_FIELDS[s].index(k), v) for k, v in lim.items()) for s, lim in LIMITS.items()}
 REQUIRED = ("attitude", "position", "imu")
+_newest = operator.itemgetter(-1)
 OPTIONAL = ("servo", "target")
 _ANGLES = {"attitude": (0, 1, 2)}
 
@@ -162,6 +164,7 @@ class Aligner:
         n = self.config.buffer
         self._t: dict[str, deque[float]] = {s: deque(maxlen=n) for s in STREAM_FIELDS}
         self._v: dict[str, deque[tuple[float, ...]]] = {s: deque(maxlen=n) for s in STREAM_FIELDS}
+        self._required = [self._t[s] for s in REQUIRED]  # their sample times, for ready_ticks
         self._next_tick: int | None = None  # index k of the next tick, t = k · period
         self._emitted_until = -math.inf
         self._segment_start = True
@@ -179,7 +182,7 @@ class Aligner:
         stream, t, values = sample
         if stream == "servo":  # SERVO_OUTPUT_RAW.time_usec is 32 bits: it wraps every 71.6 min
             t = self._unwrap_servo(t)
-        if stream in REQUIRED and not all(math.isfinite(v) for v in values):
+        if stream in REQUIRED and not all(map(math.isfinite, values)):
             self.stats.non_finite += 1
             return None
         if any(abs(values[i]) > lim for i, lim in _LIMITS.get(stream, ())):
@@ -251,11 +254,12 @@ class Aligner:
     def ready_ticks(self) -> int:
         """How many ticks :meth:`pull` could emit now, at most (cheap: no arrays are built).
         Large when the clock has not started yet, so that the first pull is not held back."""
-        if any(not self._t[s] for s in REQUIRED):
+        required = self._required  # called for every message: no generators
+        if not all(required):
             return 0
         if self._next_tick is None:
             return 1 << 30
-        ready_until = min(self._t[s][-1] for s in REQUIRED)
+        ready_until: float = min(map(_newest, required))
         return max(0, math.floor(ready_until / self.period_us + 1e-9) - self._next_tick + 1)
 
     def tick_time_us(self, ahead: int) -> float | None:
