@@ -49,6 +49,11 @@ from companion.frames import GRAVITY
 from companion.profile import Loop, Motors, Profile
 
 Array = NDArray[np.float64]
+# a contact's arm as the step loop reads it: k0, pull_only, stiffness, damping, yaw stiffness,
+# yaw damping, then per sample the hand's offset (n, e, d) and velocity (n, e, d), its yaw and
+# yaw rate, the grip
+_Hand = tuple[int, bool, float, float, float, float, list[float], list[float], list[float],
+              list[float], list[float], list[float], list[float], list[float], list[float]]
 
 __all__ = [
     "Contact",
@@ -358,10 +363,10 @@ def simulate_vehicle(
     for ci, c in enumerate(forcing.contacts):
         for k in range(max(0, c.k0), min(n, c.k1)):
             active[k] = ci
-    hands = [
+    hands: list[_Hand] = [
         (c.k0, c.pull_only, c.stiffness, c.damping, c.yaw_stiffness, c.yaw_damping,
-         *(c.hand_ned[:, i].tolist() for i in range(3)),
-         *(c.hand_vel_ned[:, i].tolist() for i in range(3)),
+         c.hand_ned[:, 0].tolist(), c.hand_ned[:, 1].tolist(), c.hand_ned[:, 2].tolist(),
+         c.hand_vel_ned[:, 0].tolist(), c.hand_vel_ned[:, 1].tolist(), c.hand_vel_ned[:, 2].tolist(),
          c.hand_yaw.tolist(), c.hand_yaw_rate.tolist(), c.grip.tolist())
         for c in forcing.contacts
     ]
