@@ -42,6 +42,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+try:  # what np.interp calls after its argument checks: one column costs half as much
+    from numpy._core.multiarray import interp as _np_interp
+except ImportError:  # another numpy layout: the public function, the same values
+    _np_interp = np.interp
+
 from companion.messages import (
     Attitude,
     HighresImu,
@@ -156,6 +161,7 @@ class Aligner:
     def __init__(self, config: AlignerConfig | None = None) -> None:
         self.config = config or AlignerConfig()
         self.period_us = 1e6 / self.config.rate_hz
+        self._max_gap_us = self.config.max_gap_s * 1e6
         self.stats = AlignerStats()
         self.events: deque[AlignerEvent] = deque(maxlen=256)
         self._reset_clock()
@@ -165,6 +171,10 @@ class Aligner:
         self._t: dict[str, deque[float]] = {s: deque(maxlen=n) for s in STREAM_FIELDS}
         self._v: dict[str, deque[tuple[float, ...]]] = {s: deque(maxlen=n) for s in STREAM_FIELDS}
         self._required = [self._t[s] for s in REQUIRED]  # their sample times, for ready_ticks
+        # the streams whose buffer may hold two consecutive samples more than max_gap apart: a
+        # sample appended that far after the newest (putting one back in order splits a step,
+        # dropping the oldest joins none); the others need no gap search
+        self._gapped: set[str] = set()
         self._next_tick: int | None = None  # index k of the next tick, t = k · period
         self._emitted_until = -math.inf
         self._segment_start = True
@@ -216,6 +226,8 @@ class Aligner:
         self._back[stream] = None
         if len(ts) == ts.maxlen:
             self.stats.overflow += 1
+        if ts and t - ts[-1] > self._max_gap_us:
+            self._gapped.add(stream)
         ts.append(t)
         vs.append(values)
         self.stats.accepted[stream] += 1
@@ -301,21 +313,24 @@ class Aligner:
         arrays = {s: np.fromiter(self._t[s], dtype=np.float64, count=len(self._t[s])) for s in REQUIRED}
         index = self._valid_ticks(k0, k1, arrays)
         ticks = np.asarray(index * self.period_us, dtype=np.float64)
-        valid = np.ones(ticks.shape[0], dtype=bool)
+        valid: NDArray[np.bool_] | None = None  # None: every tick (the usual case)
         fields: dict[str, Array] = {}
-        max_gap = self.config.max_gap_s * 1e6
         for s in REQUIRED:
             ts = arrays[s]
             vs = np.asarray(self._v[s], dtype=np.float64)  # (samples, fields)
-            angles = _ANGLES.get(s)
+            names = STREAM_FIELDS[s]
+            angles = len(_ANGLES.get(s, ()))  # the first fields
             if angles:
-                vs = np.concatenate([_unwrap(vs[:, :len(angles)]), vs[:, len(angles):]], axis=1)
-            cols, ok = _interp(ticks, ts, vs, max_gap)
-            valid &= ok
-            for j, name in enumerate(STREAM_FIELDS[s]):
-                fields[name] = cols[:, j]
-            if angles:  # yaw back into [-pi, pi); roll and pitch never leave it
-                fields[STREAM_FIELDS[s][2]] = (cols[:, 2] + np.pi) % (2 * np.pi) - np.pi
+                unwrapped = _unwrap(vs[:, :angles])
+                for j in range(angles):
+                    fields[names[j]] = _np_interp(ticks, ts, unwrapped[:, j])
+                # yaw back into [-pi, pi); roll and pitch never leave it
+                fields[names[2]] = (fields[names[2]] + np.pi) % (2 * np.pi) - np.pi
+            for j in range(angles, len(names)):
+                fields[names[j]] = _np_interp(ticks, ts, vs[:, j])
+            ok = _usable(ticks, ts, self._max_gap_us, s not in self._gapped)
+            if ok is not None:
+                valid = ok if valid is None else valid & ok
         for s in OPTIONAL:
             names = STREAM_FIELDS[s]
             if not self._t[s]:
@@ -335,27 +350,27 @@ class Aligner:
         self._emitted_until = k1 * self.period_us
         self._trim(self._emitted_until)
         # a batch also breaks where ticks were skipped (a gap between them)
-        if index.shape[0] == k1 - k0 + 1:  # none skipped
-            breaks = np.zeros(index.shape[0], dtype=bool)
-        else:
-            breaks = np.concatenate([index[:1] > k0, np.diff(index) > 1])
+        breaks = None if index.shape[0] == k1 - k0 + 1 else (  # None: none skipped
+            np.concatenate([index[:1] > k0, np.diff(index) > 1]))
         return self._split(ticks, fields, valid, breaks)
 
     def _valid_ticks(self, k0: int, k1: int, arrays: dict[str, Array]) -> NDArray[np.int64]:
         """Tick indices in [k0, k1] outside every gap of a required stream (``arrays``: each
-        one's sample times); gaps reported.
+        one's sample times); gaps reported. Only the streams in ``_gapped`` are searched, and
+        those found without a gap leave it.
 
         Built without allocating the ticks inside a gap, however long the outage was.
         """
-        max_gap = self.config.max_gap_s * 1e6
+        max_gap = self._max_gap_us
         gaps: list[tuple[float, float, str]] = []
         for s in REQUIRED:
             ts = arrays[s]
-            if ts.shape[0] < 2:
-                continue
+            if s not in self._gapped:
+                continue  # no gap: the usual case, without a search
             steps = ts[1:] - ts[:-1]
-            if steps.max() <= max_gap:
-                continue  # no gap: the usual case, without building the list
+            if ts.shape[0] < 2 or steps.max() <= max_gap:
+                self._gapped.discard(s)  # none now (dropping the oldest samples makes none)
+                continue
             for i in np.flatnonzero(steps > max_gap):
                 a, b = float(ts[i]), float(ts[i + 1])
                 if b > k0 * self.period_us:
@@ -381,18 +396,23 @@ class Aligner:
         parts = [np.arange(x, y + 1, dtype=np.int64) for x, y in keep if y >= x]
         return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
 
-    def _split(self, ticks: Array, fields: dict[str, Array], valid: NDArray[np.bool_],
-               breaks: NDArray[np.bool_]) -> list[AlignedBatch]:
-        """Runs of valid ticks, split where ticks were skipped; each break starts a segment."""
+    def _split(self, ticks: Array, fields: dict[str, Array], valid: NDArray[np.bool_] | None,
+               breaks: NDArray[np.bool_] | None) -> list[AlignedBatch]:
+        """Runs of valid ticks, split where ticks were skipped; each break starts a segment.
+        ``valid`` None: every tick is; ``breaks`` None: none was skipped."""
         out: list[AlignedBatch] = []
         if ticks.shape[0] == 0:
             self._segment_start = True
             return out
-        if valid.all() and not breaks.any():  # one run: the usual case, without slicing
-            out.append(AlignedBatch(ticks, fields, self._segment_start))
+        if (valid is None or valid.all()) and (breaks is None or not breaks.any()):
+            out.append(AlignedBatch(ticks, fields, self._segment_start))  # one run, the usual case
             self._segment_start = False
             self.stats.ticks += int(ticks.shape[0])
             return out
+        if valid is None:
+            valid = np.ones(ticks.shape[0], dtype=bool)
+        if breaks is None:
+            breaks = np.zeros(ticks.shape[0], dtype=bool)
         starts = valid & (np.concatenate([[True], ~valid[:-1]]) | breaks)
         edges = np.flatnonzero(starts)
         for i, a in enumerate(edges):
@@ -441,27 +461,23 @@ def _unwrap(p: Array) -> Array:
     return up
 
 
-def _interp(x: Array, xp: Array, fp: Array, max_gap: float) -> tuple[Array, NDArray[np.bool_]]:
-    """Each column of ``fp`` (rows sampled at the increasing ``xp``) at ``x``, as ``np.interp``
-    gives it column by column (the same arithmetic: equal to the bit), with one search and one
-    gather of whole rows for all columns; and whether each ``x`` has a sample at it, or two
-    around it at most ``max_gap`` apart. Returns (len(x), columns)."""
+def _usable(x: Array, xp: Array, max_gap: float, gap_free: bool) -> NDArray[np.bool_] | None:
+    """Whether each tick of the increasing ``x`` can be interpolated from the samples at the
+    increasing ``xp``: it is a sample time, or lies between two samples at most ``max_gap``
+    apart (or beyond the newest: the aligner never asks for one there). None where every one
+    can: ``gap_free`` (no two consecutive samples further apart) and none before the oldest."""
+    if gap_free and (x.shape[0] == 0 or x[0] >= xp[0]):
+        return None
     n = xp.shape[0]
     j = np.searchsorted(xp, x, side="right") - 1  # xp[j] <= x < xp[j + 1]
-    jc = np.maximum(j, 0)
-    # rows gathered with take: a third of the time of fp[j] on this kind of machine
     if n == 1:
-        return fp.take(jc, axis=0), j >= 0
+        return j >= 0
+    jc = np.maximum(j, 0)
     j0 = np.minimum(jc, n - 2)
-    x0 = xp[j0]
-    span = xp[j0 + 1] - x0
-    v0 = fp.take(j0, axis=0)
-    cols = (fp.take(j0 + 1, axis=0) - v0) / span[:, None] * (x - x0)[:, None] + v0
-    # np.interp: the sample itself at or beyond the ends and where x is a sample time
-    at = (xp[jc] == x) | (j < 0) | (x >= xp[-1])
-    np.copyto(cols, fp.take(jc, axis=0), where=at[:, None])
-    ok = (j >= 0) & (at | (span <= max_gap))
-    return cols, ok
+    span = xp[j0 + 1] - xp[j0]
+    at = (xp[jc] == x) | (x >= xp[-1])
+    ok: NDArray[np.bool_] = (j >= 0) & (at | (span <= max_gap))
+    return ok
 
 
 def _bisect(ts: deque[float], t: float) -> int:

@@ -206,30 +206,38 @@ def test_streams_on_different_clocks_are_reported_not_silently_empty() -> None:
     assert any(e.kind == "clock" and "disagree" in e.detail for e in a.events)
 
 
-def test_the_one_search_interpolation_and_unwrap_are_numpys_to_the_bit() -> None:
-    """The aligner's own interpolation (one search for a stream's six fields) and unwrap (a
-    tenth of np.unwrap's cost on a pull's short columns) give np.interp's and np.unwrap's values
-    exactly: at sample times, between them, beyond both ends, across ±π and on it."""
-    from companion.resample import _interp, _unwrap
+def test_the_unwrap_is_numpys_to_the_bit_and_the_usable_ticks_follow_the_gap_rule() -> None:
+    """The aligner's own unwrap (a tenth of np.unwrap's cost on a pull's short columns) gives
+    np.unwrap's values exactly, across ±π and on it; a tick is usable at a sample, or between
+    two samples at most max_gap apart, and the shortcut for a stream without a gap (None: every
+    tick) says so only where it is true."""
+    from companion.resample import _np_interp, _unwrap, _usable
 
     rng = np.random.default_rng(7)
+    shortcuts = 0
     for trial in range(300):
         n = int(rng.integers(1, 40))
-        xp = np.cumsum(rng.uniform(1.0, 3000.0, n)) + rng.uniform(0, 1e9)
+        longest = 3000.0 if trial % 3 else 2000.0  # a third of the streams without a gap
+        xp = np.cumsum(rng.uniform(1.0, longest, n)) + rng.uniform(0, 1e9)
         fp = rng.normal(0.0, 3.0, (n, 6))
         fp[:, 0] = np.cumsum(rng.normal(0.0, 2.5, n))  # big steps: many wraps
         if trial % 5 == 0 and n > 1:
             fp[1, 1] = fp[0, 1] + np.pi  # a step of exactly π, both ways
             fp[1, 2] = fp[0, 2] - np.pi
-        x = np.sort(np.concatenate([rng.uniform(xp[0] - 500, xp[-1] + 500, 30),
-                                    xp[rng.integers(0, n, 5)]]))
+        lo_x = xp[0] - 500 if trial % 2 else xp[0]  # half the trials start at the oldest sample
+        x = np.sort(np.concatenate([rng.uniform(lo_x, xp[-1] + 500, 30), xp[rng.integers(0, n, 5)]]))
         assert np.array_equal(_unwrap(fp[:, :3]), np.unwrap(fp[:, :3], axis=0)), trial
-        cols, ok = _interp(x, xp, fp, 2000.0)
-        for j in range(6):
-            assert np.array_equal(cols[:, j], np.interp(x, xp, fp[:, j])), (trial, j)
-        # a tick is usable at a sample, or between two samples at most 2 ms apart
+        assert np.array_equal(_np_interp(x, xp, fp[:, 1]), np.interp(x, xp, fp[:, 1])), trial
         left = np.searchsorted(xp, x, side="left")
         hi, lo = np.minimum(left, n - 1), np.maximum(left - 1, 0)
         want = (xp[hi] == x) | ((left > 0) & (xp[hi] - xp[lo] <= 2000.0))
         inside = x <= xp[-1]  # the aligner never asks beyond the newest sample
-        assert np.array_equal(ok[inside], want[inside]), trial
+        gap_free = n == 1 or bool(np.diff(xp).max() <= 2000.0)
+        for free in {False, gap_free}:
+            ok = _usable(x, xp, 2000.0, free)
+            if ok is None:
+                shortcuts += 1
+                assert free and want[inside].all(), trial
+            else:
+                assert np.array_equal(ok[inside], want[inside]), trial
+    assert shortcuts > 10  # the shortcut was taken, and checked
