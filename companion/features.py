@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.frames import inertial_acceleration_ned, tilt, wrap_pi
+from companion.frames import vertical_features, wrap_pi
 from companion.profile import Motors, Safety
 from companion.resample import AlignedBatch
 
@@ -70,20 +70,20 @@ def compute(batch: AlignedBatch, refs: References, motors: Motors,
     f = batch.fields
     roll, pitch, yaw = f["roll"], f["pitch"], f["yaw"]
     out: dict[str, Array] = {}
-    if "e_z_acc" in want or "acc_norm" in want:
-        a = inertial_acceleration_ned(f["xacc"], f["yacc"], f["zacc"], roll, pitch, yaw)
+    if "e_z_acc" in want or "acc_norm" in want or "tilt" in want:
+        a_d, a_norm, eta = vertical_features(f["xacc"], f["yacc"], f["zacc"], roll, pitch)
         if "e_z_acc" in want:
-            out["e_z_acc"] = a[:, 2]
+            out["e_z_acc"] = a_d
         if "acc_norm" in want:
-            out["acc_norm"] = np.linalg.norm(a, axis=1)
+            out["acc_norm"] = a_norm
+        if "tilt" in want:
+            out["tilt"] = eta
     if "e_z" in want:
         target_z = f["target_z"]
         out["e_z"] = f["z"] - np.where(np.isfinite(target_z), target_z, refs.z_ned)
     if "e_z_rate" in want:
         target_vz = f["target_vz"]
         out["e_z_rate"] = f["vz"] - np.where(np.isfinite(target_vz), target_vz, 0.0)
-    if "tilt" in want:
-        out["tilt"] = tilt(roll, pitch)
     if "roll" in want:
         out["roll"] = roll
     if "pitch" in want:
@@ -154,11 +154,9 @@ class HoverLatch:
             return None
         f = batch.fields
         speed = np.sqrt(f["vx"] ** 2 + f["vy"] ** 2 + f["vz"] ** 2)
-        ok = (speed <= self.safety.max_speed_m_s) & (
-            tilt(f["roll"], f["pitch"]) <= math.radians(self.safety.max_tilt_deg))
+        _, acc, eta = vertical_features(f["xacc"], f["yacc"], f["zacc"], f["roll"], f["pitch"])
+        ok = (speed <= self.safety.max_speed_m_s) & (eta <= math.radians(self.safety.max_tilt_deg))
         yaw_out = yaw_output(batch, self.motors)
-        acc = np.linalg.norm(inertial_acceleration_ned(
-            f["xacc"], f["yacc"], f["zacc"], f["roll"], f["pitch"], f["yaw"]), axis=1)
         for i in range(len(batch)):
             if not ok[i]:
                 self.restart_window()

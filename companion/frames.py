@@ -64,6 +64,31 @@ def inertial_acceleration_ned(
     return np.asarray(np.einsum("...ij,...j->...i", r, f) + G_NED, dtype=np.float64)
 
 
+def down_axis_frd(roll: ArrayLike, pitch: ArrayLike) -> tuple[Array, Array, Array]:
+    """The world's down axis in body (FRD) axes: the third row of R = R_ned←frd,
+    (R31, R32, R33) = (−sin θ, sin φ cos θ, cos φ cos θ). Yaw does not enter."""
+    phi = np.asarray(roll, dtype=np.float64)
+    theta = np.asarray(pitch, dtype=np.float64)
+    ct = np.cos(theta)
+    return -np.sin(theta), np.sin(phi) * ct, np.cos(phi) * ct
+
+
+def vertical_features(xacc: ArrayLike, yacc: ArrayLike, zacc: ArrayLike, roll: ArrayLike,
+                      pitch: ArrayLike) -> tuple[Array, Array, Array]:
+    """(a_d, ‖a‖, η) from FRD specific force f and roll and pitch, a = R f + g the inertial
+    acceleration in NED (:func:`inertial_acceleration_ned`) and η the tilt (:func:`tilt`),
+    without yaw or 3×3 matrices: with r = R's third row (:func:`down_axis_frd`),
+    a_d = r · f + g; ‖a‖ = ‖Rᵀ a‖ = ‖f + g rᵀ‖ (a rotation keeps lengths); cos η = R33 and
+    sin η = ‖(R31, R32)‖ (a row of R is a unit vector). The same values to rounding, in a
+    third of the numpy operations (they are what a live pull spends its time on)."""
+    r1, r2, r3 = down_axis_frd(roll, pitch)
+    fx, fy, fz = (np.asarray(v, dtype=np.float64) for v in (xacc, yacc, zacc))
+    a_d = r1 * fx + r2 * fy + r3 * fz + GRAVITY
+    norm = np.hypot(np.hypot(fx + GRAVITY * r1, fy + GRAVITY * r2), fz + GRAVITY * r3)
+    eta = np.arctan2(np.hypot(r1, r2), r3)
+    return a_d, norm, eta
+
+
 def wrap_pi(angle: ArrayLike) -> Array:
     """Wrap angles to [−π, π)."""
     a = np.asarray(angle, dtype=np.float64)

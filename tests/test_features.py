@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 
 from companion.features import HoverLatch, References, compute, yaw_output
-from companion.frames import GRAVITY, inertial_acceleration_ned, rotation_ned_from_frd, tilt
+from companion.frames import (
+    GRAVITY,
+    inertial_acceleration_ned,
+    rotation_ned_from_frd,
+    tilt,
+    vertical_features,
+)
 from companion.profile import load_profile
 from companion.resample import STREAM_FIELDS, AlignedBatch
 
@@ -58,6 +64,21 @@ def test_tilted_hover_at_rest_has_no_acceleration() -> None:
                       zacc=g_body[2]), References(z_ned=0.0, yaw=0.4, yaw_out=0.0), BASE.motors)
     assert np.allclose(f["acc_norm"], 0.0, atol=1e-12)
     assert np.allclose(f["tilt"], math.acos(math.cos(roll) * math.cos(pitch)))
+
+
+def test_the_yaw_free_vertical_features_are_the_rotation_matrix_ones() -> None:
+    """a_d, ‖a‖ and η from roll and pitch alone (what a pull computes) are the down component
+    and the length of a = R f + g and the tilt, for any attitude (yaw included) and force."""
+    rng = np.random.default_rng(11)
+    n = 2000
+    roll, yaw = rng.uniform(-math.pi, math.pi, (2, n))
+    pitch = rng.uniform(-math.pi / 2, math.pi / 2, n)
+    f = rng.normal(0.0, 15.0, (3, n))
+    a = inertial_acceleration_ned(*f, roll, pitch, yaw)
+    a_d, norm, eta = vertical_features(*f, roll, pitch)
+    assert np.allclose(a_d, a[:, 2], rtol=0, atol=1e-12)
+    assert np.allclose(norm, np.linalg.norm(a, axis=1), rtol=0, atol=1e-12)
+    assert np.allclose(eta, tilt(roll, pitch), rtol=0, atol=1e-12)
 
 
 def test_pure_vertical_acceleration_gives_its_norm() -> None:

@@ -87,7 +87,7 @@ DEPENDS: dict[str, tuple[str, ...]] = {
     "e_z": ("z",),
     "e_z_rate": ("vz",),
     "e_z_acc": ("xacc", "yacc", "zacc", "roll", "pitch"),  # the vertical: no yaw in it
-    "acc_norm": ("xacc", "yacc", "zacc", "roll", "pitch", "yaw"),
+    "acc_norm": ("xacc", "yacc", "zacc", "roll", "pitch"),  # a turn about the vertical keeps it
     "tilt": ("roll", "pitch"),
     "roll": ("roll",),
     "pitch": ("pitch",),
