@@ -78,10 +78,10 @@ class Steps:
         n = x.shape[0]
         if n == 0:
             return out
-        finite = np.all(np.isfinite(x), axis=1)
-        if finite.all():  # one complete run, the usual case: no run boundaries to find
+        if np.isfinite(x).all():  # one complete run, the usual case: no run boundaries to find
             seg = self._blocks(time_us, x)
             return out if seg is None else [seg]
+        finite = np.all(np.isfinite(x), axis=1)
         edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
         for a, b in zip(edges[::2], edges[1::2], strict=True):
             if a > 0:
@@ -96,34 +96,26 @@ class Steps:
         return out
 
     def _blocks(self, t: Array, x: Array) -> Segment | None:
-        k = self.decimation
-        start = self._fresh
-        # complete the block in progress
-        need = k - self._count
-        head = min(need, x.shape[0])
-        times: list[float] = []
-        rows: list[Array] = []
-        if head:
-            self._acc += x[:head].sum(axis=0)
-            self._count += head
-            if self._count == k:
-                times.append(float(t[head - 1]))
-                rows.append(self._acc / k)
-                self._acc = np.zeros_like(self._acc)
-                self._count = 0
-        rest_t, rest = t[head:], x[head:]
-        m = rest.shape[0] // k
-        if m:
-            rows.extend(rest[:m * k].reshape(m, k, -1).mean(axis=1))
-            times.extend(rest_t[k - 1:m * k:k].tolist())
-        tail = rest[m * k:]
-        if tail.shape[0]:
-            self._acc += tail.sum(axis=0)
-            self._count += tail.shape[0]
-        if not rows:
+        """The blocks ``x`` completes (the one in progress first) as one segment; the rest
+        carried. Every block's sum in one ``np.add.reduceat`` (summed in order, as a block
+        mean adds its samples)."""
+        k, c, n = self.decimation, self._count, x.shape[0]
+        m = (c + n) // k  # blocks completed
+        if m == 0:
+            self._acc += x.sum(axis=0)
+            self._count = c + n
             return None
-        self._fresh = False
-        return Segment(np.asarray(times, dtype=np.float64), np.vstack(rows), start)
+        head = k - c  # samples that complete the block in progress
+        starts = np.arange(head % k, n, k)  # where each block (and the tail) starts in x
+        if c:
+            starts = np.concatenate(([0], starts))
+        sums = np.add.reduceat(x, starts, axis=0)
+        if c:
+            sums[0] += self._acc
+        self._count = (c + n) % k
+        self._acc = sums[m] if self._count else np.zeros(x.shape[1])
+        start, self._fresh = self._fresh, False
+        return Segment(t[head - 1:head - 1 + m * k:k], sums[:m] / k, start)
 
 
 @dataclass(frozen=True, slots=True)
