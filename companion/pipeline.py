@@ -166,17 +166,16 @@ def to_tid(transform: TidTransform, phys: Mapping[str, Array], refs: features.Re
             if len(ok):
                 armed[name] = bool(ok[-1])
             continue
-        x = np.column_stack([phys[k] for k in transform.inputs(name)])
+        x = np.column_stack([phys[k] for k in transform.inputs(name)])  # a new array
         if spec.hover_baseline:
-            x = x.copy()
             x[:, 0] -= base
-        finite = np.all(np.isfinite(x), axis=1)
-        if x.shape[0] and finite.all():  # one finite run, the usual case: no boundaries to find
+        if x.shape[0] and np.isfinite(x).all():  # one finite run, the usual case: no boundaries
             if not armed.get(name, False):
                 transform.restart(name, [float(x[0, 0])])
             armed[name] = True
             tid[name] = transform.run(name, x) + base
             continue
+        finite = np.all(np.isfinite(x), axis=1)
         y = np.full(x.shape[0], np.nan)
         # contiguous finite runs; a run that starts after NaNs restarts the filter
         edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
