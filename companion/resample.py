@@ -175,6 +175,7 @@ class Aligner:
         # sample appended that far after the newest (putting one back in order splits a step,
         # dropping the oldest joins none); the others need no gap search
         self._gapped: set[str] = set()
+        self._reported: dict[str, float] = {}  # per stream, the start of the last gap reported
         self._next_tick: int | None = None  # index k of the next tick, t = k · period
         self._emitted_until = -math.inf
         self._segment_start = True
@@ -383,7 +384,10 @@ class Aligner:
             if ka >= lo:
                 keep.append((lo, min(ka, k1)))
             if kb > lo:
-                if not any(g[0] < a < g[1] for g in gaps):  # one outage, one report
+                # one outage, one report: not for a stream whose gap lies inside another's, nor
+                # again at the next pull (a gap not yet passed stays in the buffer)
+                if not any(g[0] < a < g[1] for g in gaps) and self._reported.get(s) != a:
+                    self._reported[s] = a
                     self.stats.gaps += 1
                     self.events.append(AlignerEvent(
                         "gap", s, a, f"no {s} sample for {(b - a) / 1e6:.3f} s "

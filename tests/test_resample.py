@@ -84,6 +84,18 @@ def test_a_gap_in_one_stream_splits_the_segment_and_is_reported() -> None:
     assert len(starts) == 2 and 11.48 <= starts[1] <= 11.5
 
 
+def test_an_outage_is_reported_once_however_often_the_aligner_is_pulled() -> None:
+    """The live service pulls after any datagram: a pull that comes back from an IMU outage
+    before the slower position stream has caught up must not report the same gap again."""
+    msgs = [m for _, m in streams(10, 14) if not (isinstance(m, HighresImu)
+                                               and 11.0 < m.time_usec / 1e6 < 11.5)]
+    for every in (1, 3, 7):
+        a = Aligner()
+        a.align_all(msgs, every=every)
+        gaps = [e for e in a.events if e.kind == "gap"]
+        assert a.stats.gaps == 1 and len(gaps) == 1 and gaps[0].stream == "imu", every
+
+
 def test_a_stopped_stream_holds_the_clock() -> None:
     msgs = [m for _, m in streams(10, 12) if not (isinstance(m, HighresImu) and m.time_usec > 11e6)]
     _, batches = run(msgs)
