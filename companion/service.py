@@ -8,7 +8,8 @@ One :class:`Service` runs one vehicle, as one ``asyncio.TaskGroup`` of named tas
   in the link's read callback (:meth:`Service._messages`, no task switch per datagram); the
   latest state (armed, mode, height, speed, tilt, freshness) for the gate; the task itself
   only ends the service when the link fails;
-- **supervisor**: the state machine, every 50 ms, and the health it publishes;
+- **supervisor**: the state machine, every 50 ms, and the health it publishes (ticked in the
+  first read wake-up after it is due, its own timer only where none comes);
 - **actions**: the handover, one at a time: gate → hold → release → give control back;
 - **events**: every event to the JSONL log (fsynced), STATUSTEXT and MQTT, in order;
 - **mqtt** (when configured) and the **enable/disable** commands it brings.
@@ -115,6 +116,12 @@ _SEVERITIES = {"debug": MAV_SEVERITY_INFO, "info": MAV_SEVERITY_INFO, "notice": 
                "critical": MAV_SEVERITY_CRITICAL}
 
 
+SUPERVISOR_S = 0.05
+"""The supervisor's period (:meth:`Service._supervise`)."""
+SUPERVISOR_LATE_S = 0.05
+"""How long past due a supervisor tick waits for a read wake-up to run in before its own timer
+wakes the loop: while telemetry flows the service wakes at least every 50 ms anyway, and each
+wake-up of its own costs this machine about 170 µs of CPU however little it does."""
 READ_MARGIN_S = 0.002
 """Paced reads resume this long before the earliest the next pull's data can be read."""
 _PACED_STATES = frozenset({"on_ground", "airborne", "hover_settling", "ready"})
@@ -198,6 +205,26 @@ class VehicleState:
         return -self.position.z if self.position is not None else math.nan
 
 
+@dataclass
+class _Ticks:
+    """The supervisor's clock and what it remembers from tick to tick (loop seconds)."""
+
+    start: float = 0.0
+    due: float = math.inf  # the next tick
+    timer: asyncio.TimerHandle | None = None  # wakes the supervisor task if no read does
+    woken: asyncio.Future[None] | None = None  # what the supervisor task awaits
+    watchdog: float | None = None  # systemd's watchdog interval, s
+    last_dog: float = 0.0
+    last_status: float = 0.0
+    healthy_before: bool | None = None
+    ticks: int = 0  # ticks so far
+    own_wakeups: int = 0  # of them, the ones its timer woke the loop for
+
+    def wake(self) -> None:
+        if self.woken is not None and not self.woken.done():
+            self.woken.set_result(None)
+
+
 class Service:
     """One vehicle's handover service (see the module docstring)."""
 
@@ -232,6 +259,7 @@ class Service:
         self.started = asyncio.Event()
         self.flavour_mismatch: str | None = None
         self.last_outcomes: list[tuple[str, CommandOutcome]] = []
+        self._tick = _Ticks()  # the supervisor's
 
     def check(self) -> None:
         """:class:`ConfigError` for a configuration that cannot work, before anything starts."""
@@ -360,9 +388,16 @@ class Service:
             arrived = mono if pace else None  # the arrival times serve paced reads only
             self._observe(mono, rx)
             path.push(rx, arrived)
+        found = False
         if path.pull_due():
             for f in path.pull():
                 self._found(f)
+                found = True
+        tick = self._tick
+        if tick.timer is not None and not found:  # a detection's actions go first
+            now = asyncio.get_running_loop().time()
+            if now >= tick.due:
+                self._supervise(now)
         if self.config.pace_reads and self.state in _PACED_STATES:
             # nothing can complete the next pull before this: let the socket fill until
             # just before it (one wake-up per pull, not one per datagram)
@@ -515,35 +550,58 @@ class Service:
     # -- supervisor -------------------------------------------------------------------------
 
     async def _supervisor_task(self) -> None:
+        """Tick :meth:`_supervise` every :data:`SUPERVISOR_S`: in the first read wake-up after
+        a tick is due (:meth:`_messages`), or here, woken by a timer, where no datagram came
+        within :data:`SUPERVISOR_LATE_S` of it (no telemetry, a lost link). A tick's exception
+        ends the service either way (from the read callback it fails the link)."""
         loop = asyncio.get_running_loop()
-        watchdog = self.notifier.watchdog_interval_s
-        last_dog = last_status = 0.0
-        healthy_before: bool | None = None
-        start = loop.time()
-        while True:
-            await asyncio.sleep(0.05)
-            now = loop.time()
-            stale, slow = self._telemetry_stale(), self._telemetry_slow()
-            self._advance(stale, slow)
-            problems = stale + slow
-            healthy = not problems
-            # unhealthy at start is said only when it lasts: the streams start slow, at the
-            # autopilot's default rates, until the requests for them are answered
-            if healthy != healthy_before and (
-                    healthy_before is not None or healthy or now - start >= FIRST_HEALTH_S):
-                self.emit("health", {"telemetry": "healthy" if healthy else "unhealthy",
-                                     "release": "enabled" if healthy else "disabled",
-                                     "problems": problems, **self._stream_report()},
-                          severity="notice" if healthy else "warning",
-                          text="telemetry healthy" if healthy else
-                          f"telemetry: {', '.join(problems)}: no release")
-                healthy_before = healthy
-            if watchdog is not None and now - last_dog >= watchdog / 2:
-                self.notifier.watchdog()
-                last_dog = now
-            if now - last_status >= 1.0:
-                last_status = now
-                self._publish_status(healthy)
+        tick = self._tick
+        tick.start = loop.time()
+        tick.watchdog = self.notifier.watchdog_interval_s
+        self._supervise(tick.start)
+        assert tick.timer is not None
+        try:
+            while True:
+                tick.woken = loop.create_future()
+                await tick.woken
+                tick.own_wakeups += 1
+                self._supervise(loop.time())
+        finally:
+            tick.timer.cancel()
+            tick.timer = None  # and no more ticks from the read callback
+
+    def _supervise(self, now: float) -> None:
+        """One tick of the supervisor: the state machine's timed transitions, the health event,
+        the systemd watchdog and the status file; then the next tick is due in
+        :data:`SUPERVISOR_S`, its timer :data:`SUPERVISOR_LATE_S` later."""
+        tick = self._tick
+        loop = asyncio.get_running_loop()
+        tick.due = now + SUPERVISOR_S
+        if tick.timer is not None:
+            tick.timer.cancel()
+        tick.timer = loop.call_at(tick.due + SUPERVISOR_LATE_S, tick.wake)
+        tick.ticks += 1
+        stale, slow = self._telemetry_stale(), self._telemetry_slow()
+        self._advance(stale, slow)
+        problems = stale + slow
+        healthy = not problems
+        # unhealthy at start is said only when it lasts: the streams start slow, at the
+        # autopilot's default rates, until the requests for them are answered
+        if healthy != tick.healthy_before and (
+                tick.healthy_before is not None or healthy or now - tick.start >= FIRST_HEALTH_S):
+            self.emit("health", {"telemetry": "healthy" if healthy else "unhealthy",
+                                 "release": "enabled" if healthy else "disabled",
+                                 "problems": problems, **self._stream_report()},
+                      severity="notice" if healthy else "warning",
+                      text="telemetry healthy" if healthy else
+                      f"telemetry: {', '.join(problems)}: no release")
+            tick.healthy_before = healthy
+        if tick.watchdog is not None and now - tick.last_dog >= tick.watchdog / 2:
+            self.notifier.watchdog()
+            tick.last_dog = now
+        if now - tick.last_status >= 1.0:
+            tick.last_status = now
+            self._publish_status(healthy)
 
     def _advance(self, stale: list[str], slow: list[str]) -> None:
         """The state machine's transitions that time and telemetry make (not the handover);

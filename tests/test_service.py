@@ -188,6 +188,35 @@ def test_paced_reads_wake_the_service_a_fraction_as_often_and_release_as_soon(tm
     assert wakeups[0] < 0.6 * wakeups[1], wakeups
 
 
+def test_the_supervisor_ticks_in_the_read_wake_ups_while_telemetry_flows_and_alone_after(
+        tmp_path: Path) -> None:
+    """The state machine's 50 ms tick runs inside the wake-ups that read telemetry (each
+    wake-up of its own costs CPU), and goes on by itself once the autopilot falls silent."""
+
+    async def silence(fake: FakeAutopilot, s: Service) -> None:
+        while s.state != "ready":
+            await asyncio.sleep(0.05)
+        tick = s._tick
+        counts = [tick.ticks, tick.own_wakeups]
+        await asyncio.sleep(2.0)
+        seen["flowing"] = (tick.ticks - counts[0], tick.own_wakeups - counts[1])
+        fake.cut_link(3.0)  # the autopilot falls silent
+        await asyncio.sleep(1.0)
+        counts = [tick.ticks, tick.own_wakeups]
+        await asyncio.sleep(1.0)
+        seen["silent"] = (tick.ticks - counts[0], tick.own_wakeups - counts[1])
+
+    seen: dict[str, tuple[int, int]] = {}
+    f = run(fly(tmp_path, HEXA, "hover", 3, duration_s=10.0, during=silence,
+                stop_when=lambda fake, s: "silent" in seen))
+    ticks, own = seen["flowing"]
+    assert ticks >= 0.7 * 2.0 / 0.05, seen  # every 50 ms, give or take a read
+    assert own <= 0.15 * ticks, seen
+    ticks, own = seen["silent"]
+    assert ticks >= 0.5 * 1.0 / 0.1 and own == ticks, seen  # on its own, at least every 100 ms
+    assert f.service.state == "waiting_for_autopilot", f.service.history  # and it noticed
+
+
 def test_control_goes_back_after_the_hold_unless_the_pilot_took_it_meanwhile(tmp_path: Path) -> None:
     async def pilot(fake: FakeAutopilot, svc: Service) -> None:
         while fake.gripper != "open":
