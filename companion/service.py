@@ -9,7 +9,7 @@ One :class:`Service` runs one vehicle, as one ``asyncio.TaskGroup`` of named tas
   latest state (armed, mode, height, speed, tilt, freshness) for the gate; the task itself
   only ends the service when the link fails;
 - **supervisor**: the state machine, every 50 ms, and the health it publishes (ticked in the
-  first read wake-up after it is due, its own timer only where none comes);
+  wake-up of the first pull after it is due, its own timer only where no pull comes);
 - **actions**: the handover, one at a time: gate → hold → release → give control back;
 - **events**: every event to the JSONL log (fsynced), STATUSTEXT and MQTT, in order;
 - **mqtt** (when configured) and the **enable/disable** commands it brings.
@@ -118,10 +118,14 @@ _SEVERITIES = {"debug": MAV_SEVERITY_INFO, "info": MAV_SEVERITY_INFO, "notice": 
 
 SUPERVISOR_S = 0.05
 """The supervisor's period (:meth:`Service._supervise`)."""
+SUPERVISOR_EARLY_S = 0.01
+"""How much before due a tick may run after a pull (the pulls come every 50 ms or faster, at
+no fixed phase to the ticks)."""
 SUPERVISOR_LATE_S = 0.05
-"""How long past due a supervisor tick waits for a read wake-up to run in before its own timer
-wakes the loop: while telemetry flows the service wakes at least every 50 ms anyway, and each
-wake-up of its own costs this machine about 170 µs of CPU however little it does."""
+"""How long past due a supervisor tick waits for a pull to run after before its own timer wakes
+the loop: while telemetry flows the service pulls at least every 50 ms anyway, and each
+wake-up of its own costs this machine about 200 µs of CPU however little it does
+(bench/wakeups.py)."""
 READ_MARGIN_S = 0.002
 """Paced reads resume this long before the earliest the next pull's data can be read."""
 _PACED_STATES = frozenset({"on_ground", "airborne", "hover_settling", "ready"})
@@ -388,16 +392,19 @@ class Service:
             arrived = mono if pace else None  # the arrival times serve paced reads only
             self._observe(mono, rx)
             path.push(rx, arrived)
-        found = False
         if path.pull_due():
+            found = False
             for f in path.pull():
                 self._found(f)
                 found = True
-        tick = self._tick
-        if tick.timer is not None and not found:  # a detection's actions go first
-            now = asyncio.get_running_loop().time()
-            if now >= tick.due:
-                self._supervise(now)
+            # the supervisor's tick, if due, right after a pull: the next datagram that can
+            # complete a detection is a detector step away (in an earlier wake-up the tick
+            # could delay it); not after a detection (its actions go first)
+            tick = self._tick
+            if tick.timer is not None and not found:
+                now = asyncio.get_running_loop().time()
+                if now >= tick.due - SUPERVISOR_EARLY_S:
+                    self._supervise(now)
         if self.config.pace_reads and self.state in _PACED_STATES:
             # nothing can complete the next pull before this: let the socket fill until
             # just before it (one wake-up per pull, not one per datagram)
@@ -550,10 +557,10 @@ class Service:
     # -- supervisor -------------------------------------------------------------------------
 
     async def _supervisor_task(self) -> None:
-        """Tick :meth:`_supervise` every :data:`SUPERVISOR_S`: in the first read wake-up after
-        a tick is due (:meth:`_messages`), or here, woken by a timer, where no datagram came
-        within :data:`SUPERVISOR_LATE_S` of it (no telemetry, a lost link). A tick's exception
-        ends the service either way (from the read callback it fails the link)."""
+        """Tick :meth:`_supervise` every :data:`SUPERVISOR_S`: right after the first pull once a
+        tick is due (:meth:`_messages`), or here, woken by a timer, where no pull came within
+        :data:`SUPERVISOR_LATE_S` of it (no telemetry, a lost link). A tick's exception ends
+        the service either way (from the read callback it fails the link)."""
         loop = asyncio.get_running_loop()
         tick = self._tick
         tick.start = loop.time()

@@ -214,7 +214,8 @@ def test_the_supervisor_ticks_in_the_read_wake_ups_while_telemetry_flows_and_alo
     assert own <= 0.15 * ticks, seen
     ticks, own = seen["silent"]
     assert ticks >= 0.5 * 1.0 / 0.1 and own == ticks, seen  # on its own, at least every 100 ms
-    assert f.service.state == "waiting_for_autopilot", f.service.history  # and it noticed
+    health = [e["detail"]["telemetry"] for e in f.kinds("health")]
+    assert health[:2] == ["healthy", "unhealthy"], health  # and it noticed
 
 
 def test_control_goes_back_after_the_hold_unless_the_pilot_took_it_meanwhile(tmp_path: Path) -> None:
