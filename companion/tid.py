@@ -349,7 +349,7 @@ class _BlockMap:
 
     def _stack(self, n: int) -> tuple[Array, Array]:
         """M_n (see the class) as its state columns and its input columns, kept for the last
-        :data:`_KEPT` lengths asked for."""
+        :data:`_KEPT` lengths built (the first one built goes first)."""
         inputs = range(self.ab.shape[2])
         of_state = np.concatenate([self.obs[:n], self.powers[n]])
         of_inputs = np.block([[self.toeplitz[:n, :n, j] for j in inputs],
@@ -361,8 +361,8 @@ class _BlockMap:
 
 
 _KEPT = 8
-"""Block lengths whose stacked matrix :class:`_BlockMap` keeps (a pull's lengths vary by a few
-samples; a replay's are BLOCK and its remainders)."""
+"""Block lengths whose stacked matrices :class:`_BlockMap` keeps (a pull's lengths vary by a
+few samples; a replay's are BLOCK and its remainders)."""
 
 
 def realise(h: TransferFunction, n_inputs: int, rate_hz: float) -> FeatureFilter:
