@@ -297,12 +297,7 @@ class _BlockMap:
     where O_n's rows are C A^t, H_j,n is the lower-triangular Toeplitz matrix of input j's
     impulse response and R_j,n's columns are A^(n−1−i) B_j. (A, B, C, D) come from running one
     step of the recursion from each unit state and each unit input; every n's matrices are
-    slices of the ones for BLOCK, built once. For a run they are stacked into one matrix
-    M_n = [[O_n, H_0,n, H_1,n, …], [A^n, R_0,n, R_1,n, …]], so that (y, s') is M_n (s, u_0, u_1, …),
-    computed as the state's product plus the inputs': four numpy calls a block instead of two
-    and four per input (the live pulls' few lengths are kept, :data:`_KEPT` of them). One product
-    of the whole M_n would be fewer still, but a state much larger than its output then rounds
-    ten times worse.
+    slices of the ones for BLOCK, built once.
     """
 
     def __init__(self, f: FeatureFilter) -> None:
@@ -334,35 +329,16 @@ class _BlockMap:
         self.toeplitz = np.where((lag >= 0)[:, :, None], h[np.clip(lag, 0, None)], 0.0)  # (n, n, m)
         self.powers = powers
         self.ab = ab
-        self._stacked: dict[int, tuple[Array, Array]] = {}  # n → M_n, in two parts
 
     def run(self, s: Array, u: Array) -> tuple[Array, Array]:
         """(outputs, next state) for the ``1 ≤ n ≤ BLOCK`` input rows ``u`` from state ``s``."""
         n = u.shape[0]
-        kept = self._stacked.get(n)
-        if kept is None:
-            kept = self._stack(n)
-        of_state, of_inputs = kept
-        z = of_state @ s
-        z += of_inputs @ u.T.ravel()  # (u_0, u_1, …)
-        return z[:n], z[n:]
-
-    def _stack(self, n: int) -> tuple[Array, Array]:
-        """M_n (see the class) as its state columns and its input columns, kept for the last
-        :data:`_KEPT` lengths built (the first one built goes first)."""
-        inputs = range(self.ab.shape[2])
-        of_state = np.concatenate([self.obs[:n], self.powers[n]])
-        of_inputs = np.block([[self.toeplitz[:n, :n, j] for j in inputs],
-                              [self.ab[n - 1::-1, :, j].T for j in inputs]])
-        if len(self._stacked) >= _KEPT:
-            del self._stacked[next(iter(self._stacked))]  # the oldest
-        self._stacked[n] = of_state, np.ascontiguousarray(of_inputs)
-        return self._stacked[n]
-
-
-_KEPT = 8
-"""Block lengths whose stacked matrices :class:`_BlockMap` keeps (a pull's lengths vary by a
-few samples; a replay's are BLOCK and its remainders)."""
+        y = self.obs[:n] @ s
+        s_next = self.powers[n] @ s
+        for j in range(u.shape[1]):
+            y += self.toeplitz[:n, :n, j] @ u[:, j]
+            s_next += self.ab[n - 1::-1, :, j].T @ u[:, j]
+        return y, s_next
 
 
 def realise(h: TransferFunction, n_inputs: int, rate_hz: float) -> FeatureFilter:
