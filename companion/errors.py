@@ -12,13 +12,17 @@
     │                              of another format version
     ├── ScenarioError(reason)      a simulator scenario name or option is not understood
     ├── ConfigError(reason)        a service option or the environment it runs in is unusable
+    ├── ExcitationRefused(reason)  the vehicle is not in a state an excitation flight may start
+    │                              from (not armed, too low, a mode it may not command, PX4)
     └── LinkError                  something went wrong on the MAVLink link
         ├── TransportClosed        the socket or serial device can carry no more bytes
         ├── LinkLost               the autopilot stopped talking
         ├── CommandTimeout(command)
         │                          a COMMAND_LONG got no COMMAND_ACK after all retries
-        └── CommandRejected(command, result)
-                                   the autopilot answered a command with a failure result
+        ├── CommandRejected(command, result)
+        │                          the autopilot answered a command with a failure result
+        └── ParamsIncomplete(missing, count)
+                                   the parameter list did not come whole before the timeout
 """
 
 from __future__ import annotations
@@ -79,6 +83,15 @@ class ConfigError(CompanionError):
     """Raised when a service option, a key file or the event-log folder is unusable."""
 
 
+class ExcitationRefused(CompanionError):
+    """Raised when an excitation flight may not start: the vehicle is not armed, not flying
+    high enough, in a mode it may not take over, or an autopilot it cannot fly."""
+
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
+        super().__init__(f"excitation refused: {reason}")
+
+
 class TransportClosed(LinkError):
     """Raised when a transport can no longer carry bytes (peer closed, device gone)."""
 
@@ -102,3 +115,17 @@ class CommandRejected(LinkError):
         self.command = command
         self.result = result
         super().__init__(f"command {command}: rejected with result {result}")
+
+
+class ParamsIncomplete(LinkError):
+    """Raised when the parameter list did not come whole before the timeout: ``missing`` of
+    ``count`` indexes never arrived (``count`` None: not one PARAM_VALUE came)."""
+
+    def __init__(self, missing: int | None, count: int | None, timeout_s: float) -> None:
+        self.missing = missing
+        self.count = count
+        if count is None:
+            text = f"no PARAM_VALUE in {timeout_s:g} s"
+        else:
+            text = f"{missing} of {count} parameters missing after {timeout_s:g} s"
+        super().__init__(f"parameter fetch: {text}")

@@ -30,11 +30,18 @@ from typing import Any, assert_never
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from companion.errors import LinkError, TransportClosed
+from companion.errors import LinkError, ParamsIncomplete, TransportClosed
 from companion.messages import (
     MAV_AUTOPILOT_INVALID,
+    MAV_AUTOPILOT_PX4,
     MAV_CMD_SET_MESSAGE_INTERVAL,
     MAV_COMP_ID_ONBOARD_COMPUTER,
+    MAV_PARAM_TYPE_INT8,
+    MAV_PARAM_TYPE_INT16,
+    MAV_PARAM_TYPE_INT32,
+    MAV_PARAM_TYPE_UINT8,
+    MAV_PARAM_TYPE_UINT16,
+    MAV_PARAM_TYPE_UINT32,
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_CANCELLED,
     MAV_RESULT_DENIED,
@@ -51,10 +58,15 @@ from companion.messages import (
     MSG_ID_HEARTBEAT,
     MSG_ID_HIGHRES_IMU,
     MSG_ID_LOCAL_POSITION_NED,
+    MSG_ID_PARAM_REQUEST_LIST,
+    MSG_ID_PARAM_REQUEST_READ,
+    MSG_ID_PARAM_SET,
+    MSG_ID_PARAM_VALUE,
     MSG_ID_POSITION_TARGET_LOCAL_NED,
     MSG_ID_SERVO_OUTPUT_RAW,
     MSG_ID_SET_POSITION_TARGET_LOCAL_NED,
     MSG_ID_STATUSTEXT,
+    PARAM_ID_MAX,
     STATUSTEXT_MAX,
     Attitude,
     CommandAck,
@@ -63,6 +75,10 @@ from companion.messages import (
     HighresImu,
     LocalPositionNed,
     Message,
+    ParamRequestList,
+    ParamRequestRead,
+    ParamSet,
+    ParamValue,
     PositionTargetLocalNed,
     Received,
     ServoOutputRaw,
@@ -241,8 +257,41 @@ def _to_pymavlink(message: Message) -> Any:
                 message.time_boot_ms, message.target_system, message.target_component,
                 message.coordinate_frame, message.type_mask, message.x, message.y, message.z,
                 message.vx, message.vy, message.vz, 0.0, 0.0, 0.0, message.yaw, 0.0)
+        case ParamValue():
+            return mavlink2.MAVLink_param_value_message(
+                _param_id(message.param_id), message.param_value, message.param_type,
+                message.param_count, message.param_index)
+        case ParamRequestList():
+            return mavlink2.MAVLink_param_request_list_message(message.target_system,
+                                                               message.target_component)
+        case ParamRequestRead():
+            return mavlink2.MAVLink_param_request_read_message(
+                message.target_system, message.target_component, _param_id(message.param_id),
+                message.param_index)
+        case ParamSet():
+            return mavlink2.MAVLink_param_set_message(
+                message.target_system, message.target_component, _param_id(message.param_id),
+                message.param_value, message.param_type)
         case _:
             assert_never(message)
+
+
+def _param_id(name: str) -> bytes:
+    """A parameter name on the wire: up to 16 ASCII characters (ValueError otherwise)."""
+    try:
+        raw = name.encode("ascii")
+    except UnicodeEncodeError:
+        raise ValueError(f"param_id {name!r}: expected ASCII characters") from None
+    if len(raw) > PARAM_ID_MAX or b"\x00" in raw:
+        raise ValueError(f"param_id {name!r}: expected at most {PARAM_ID_MAX} characters, no NUL")
+    return raw
+
+
+def _param_name(raw: bytes | str) -> str:
+    """A parameter name off the wire: up to its first NUL, as pymavlink decodes it."""
+    if isinstance(raw, str):
+        return raw.split("\x00", 1)[0]
+    return raw.split(b"\x00", 1)[0].decode("ascii", errors="replace")
 
 
 def _from_pymavlink(msg: Any) -> Message | None:
@@ -291,6 +340,17 @@ def _from_pymavlink(msg: Any) -> Message | None:
         return SetPositionTargetLocalNed(msg.time_boot_ms, msg.target_system, msg.target_component,
                                          msg.coordinate_frame, msg.type_mask, msg.x, msg.y, msg.z,
                                          msg.vx, msg.vy, msg.vz, msg.yaw)
+    if msg_id == MSG_ID_PARAM_VALUE:
+        return ParamValue(_param_name(msg.param_id), msg.param_value, msg.param_type, msg.param_count,
+                          msg.param_index)
+    if msg_id == MSG_ID_PARAM_REQUEST_LIST:
+        return ParamRequestList(msg.target_system, msg.target_component)
+    if msg_id == MSG_ID_PARAM_REQUEST_READ:
+        return ParamRequestRead(msg.target_system, msg.target_component, _param_name(msg.param_id),
+                                msg.param_index)
+    if msg_id == MSG_ID_PARAM_SET:
+        return ParamSet(msg.target_system, msg.target_component, _param_name(msg.param_id),
+                        msg.param_value, msg.param_type)
     return None
 
 
@@ -454,8 +514,12 @@ _FAST: dict[int, tuple[Any, bytes, Any]] = {
     MSG_ID_COMMAND_ACK: _fast(MSG_ID_COMMAND_ACK, (
         "command", "result", "progress", "result_param2", "target_system", "target_component"),
         lambda v: CommandAck(*v)),
+    MSG_ID_PARAM_VALUE: _fast(MSG_ID_PARAM_VALUE, (
+        "param_id", "param_value", "param_type", "param_count", "param_index"),
+        lambda v: ParamValue(_param_name(v[0]), v[1], v[2], v[3], v[4])),
 }
-"""The telemetry stream messages (and COMMAND_ACK), decoded without pymavlink's message objects:
+"""The telemetry stream messages (and COMMAND_ACK, and PARAM_VALUE: a parameter list comes
+as a burst of a thousand or more), decoded without pymavlink's message objects:
 the same CRC, the same struct and field order (from pymavlink's tables), the same zero-padding
 of a truncated MAVLink 2 payload (``test_fast_decode_equals_pymavlink``)."""
 _CRC = mavlink2.mcrf4xx
@@ -951,6 +1015,11 @@ class Link:
         self._other_senders: set[tuple[int, int, object]] = set()  # (system, component, address)
         self._peer: object = None  # UDP: the bound autopilot's address (None: not known yet, or lost)
         self.tap: list[bytes] | None = None
+        #: set to a list to collect every frame sent (the same list as :attr:`tap`: one record
+        #: of both ways, in order)
+        self.tap_sent: list[bytes] | None = None
+        self._param_fetch: _ParamFetch | None = None
+        self._param_lock = asyncio.Lock()
         self._listener: Callable[[list[tuple[float, Received]]], None] | None = None
         self._batch: list[tuple[float, Received]] = []
         self._sink_error: asyncio.Future[None] | None = None
@@ -1159,6 +1228,8 @@ class Link:
             if ours and fut is not None and not fut.done():
                 fut.set_result(m)
             return True
+        elif isinstance(m, ParamValue) and self._param_fetch is not None:
+            self._param_fetch.add(m)
         msg_id = _MSG_IDS.get(type(m))
         if msg_id is not None and msg_id in self.streams:
             h = self.streams[msg_id]
@@ -1214,12 +1285,15 @@ class Link:
 
     async def send(self, message: Message) -> bool:
         """Send one message as our component; False (and counted) when the transport failed."""
+        frame = self._encoder.encode(message)
         try:
-            await self.transport.send(self._encoder.encode(message))
+            await self.transport.send(frame)
         except (TransportClosed, OSError):
             self.send_failures += 1
             return False
         self.sent += 1
+        if self.tap_sent is not None:
+            self.tap_sent.append(frame)
         return True
 
     async def _heartbeats(self) -> None:
@@ -1323,6 +1397,66 @@ class Link:
                 if within_s is not None and loop.time() - t0 >= within_s:
                     break
             return CommandOutcome(command, CommandResult.TIMED_OUT, attempts, loop.time() - t0)
+
+    # -- parameters -------------------------------------------------------------------------
+
+    async def fetch_params(self, *, timeout_s: float = 30.0, rounds: int = 3,
+                           quiet_s: float = 1.0) -> dict[str, float]:
+        """Every parameter of the bound autopilot, name → value (MAVLink parameter protocol).
+
+        Sends PARAM_REQUEST_LIST and collects PARAM_VALUE by index until all ``param_count``
+        have come. When they stop coming for ``quiet_s`` with indexes missing, the missing ones
+        are asked for by index with PARAM_REQUEST_READ (a few at a time), ``rounds`` times at
+        most; when nothing came at all, the list is asked for again. The PARAM_VALUEs also go
+        to :meth:`messages` (and :attr:`tap`) as any message does. Integer parameters of PX4,
+        which sends their bytes in the float, are decoded to their value.
+
+        Raises :class:`~companion.errors.ParamsIncomplete` (how many are missing) when the list
+        is not whole after ``rounds`` or ``timeout_s``, :class:`LinkError` when not bound.
+        """
+        if self.target is None:
+            raise LinkError("fetch_params: no autopilot bound yet")
+        if not 0 <= rounds <= 20:
+            raise ValueError(f"rounds={rounds}: expected 0..20")
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        async with self._param_lock:
+            fetch = self._param_fetch = _ParamFetch()
+            try:
+                async with asyncio.timeout_at(deadline):
+                    await self._collect_params(fetch, rounds, quiet_s)
+            except TimeoutError:
+                pass
+            finally:
+                self._param_fetch = None
+        missing = fetch.missing()
+        if fetch.count is None or missing:
+            raise ParamsIncomplete(None if fetch.count is None else len(missing), fetch.count, timeout_s)
+        hb = self.heartbeat
+        bytewise = hb is not None and hb.autopilot == MAV_AUTOPILOT_PX4
+        return {p.param_id: _param_number(p, bytewise) for p in fetch.values.values()}
+
+    async def _collect_params(self, fetch: _ParamFetch, rounds: int, quiet_s: float) -> None:
+        """Ask and wait until ``fetch`` is whole or the re-requests are spent (returns)."""
+        assert self.target is not None
+        system, component = self.target
+        await self.send(ParamRequestList(system, component))
+        round_ = 0
+        while True:
+            await fetch.quiet(quiet_s)
+            if fetch.whole():
+                return
+            if round_ >= rounds:
+                return
+            round_ += 1
+            if fetch.count is None:
+                await self.send(ParamRequestList(system, component))
+                continue
+            missing = fetch.missing()
+            for i in range(0, len(missing), _PARAM_READS_AT_ONCE):
+                for index in missing[i:i + _PARAM_READS_AT_ONCE]:
+                    await self.send(ParamRequestRead(system, component, "", index))
+                await fetch.quiet(_PARAM_READ_WAIT_S)  # an autopilot queues a few requests only
 
     # -- streams ----------------------------------------------------------------------------
 
@@ -1434,6 +1568,61 @@ class Link:
         return {"window_s": round(span_s, 1), "frames": stats.frames - then.frames,
                 **{f"{k}_pct": round(100 * v, 1) for k, v in fractions.items()},
                 **{k: getattr(stats, k) - getattr(then, k) for k in counts}}
+
+
+_PARAM_READS_AT_ONCE = 8
+_PARAM_READ_WAIT_S = 0.1
+_BYTEWISE = {MAV_PARAM_TYPE_UINT8: "<B", MAV_PARAM_TYPE_INT8: "<b", MAV_PARAM_TYPE_UINT16: "<H",
+             MAV_PARAM_TYPE_INT16: "<h", MAV_PARAM_TYPE_UINT32: "<I", MAV_PARAM_TYPE_INT32: "<i"}
+
+
+class _ParamFetch:
+    """The PARAM_VALUEs of one :meth:`Link.fetch_params`, by index."""
+
+    def __init__(self) -> None:
+        self.count: int | None = None
+        self.values: dict[int, ParamValue] = {}
+        self._arrived = asyncio.Event()
+
+    def add(self, p: ParamValue) -> None:
+        if p.param_count <= 0 or not 0 <= p.param_index < p.param_count:
+            return  # a value sent alone (index 65535: an answer to someone's PARAM_SET)
+        self.count = p.param_count
+        self.values[p.param_index] = p
+        self._arrived.set()
+
+    def missing(self) -> list[int]:
+        if self.count is None:
+            return []
+        return [i for i in range(self.count) if i not in self.values]
+
+    def whole(self) -> bool:
+        return self.count is not None and len(self.values) >= self.count and not self.missing()
+
+    async def quiet(self, quiet_s: float) -> None:
+        """Return once no new value has come for ``quiet_s``, or the list is whole."""
+        while not self.whole():
+            self._arrived.clear()
+            try:
+                async with asyncio.timeout(quiet_s):
+                    await self._arrived.wait()
+            except TimeoutError:
+                return
+
+
+def _param_number(p: ParamValue, bytewise: bool) -> float:
+    """A parameter's value: the wire float32 as the shortest decimal that is the same float32
+    (0.2, not 0.20000000298, as ground stations show it), or (``bytewise``: PX4) the integer
+    in its bytes."""
+    raw = struct.pack("<f", p.param_value)
+    fmt = _BYTEWISE.get(p.param_type) if bytewise else None
+    if fmt is not None:
+        return float(struct.unpack_from(fmt, raw)[0])
+    for digits in range(6, 10):
+        short = float(f"{p.param_value:.{digits}g}")
+        if struct.pack("<f", short) == raw:
+            return short
+    return float(p.param_value)
 
 
 def _address(addr: object) -> str:

@@ -21,6 +21,10 @@ MSG_ID_SET_POSITION_TARGET_LOCAL_NED = 84
 MSG_ID_COMMAND_LONG = 76
 MSG_ID_COMMAND_ACK = 77
 MSG_ID_STATUSTEXT = 253
+MSG_ID_PARAM_REQUEST_READ = 20
+MSG_ID_PARAM_REQUEST_LIST = 21
+MSG_ID_PARAM_VALUE = 22
+MSG_ID_PARAM_SET = 23
 
 # MAV_RESULT (COMMAND_ACK.result)
 MAV_RESULT_ACCEPTED = 0
@@ -62,6 +66,19 @@ MAV_SEVERITY_INFO = 6
 
 STATUSTEXT_MAX = 50
 """STATUSTEXT.text holds 50 characters."""
+PARAM_ID_MAX = 16
+"""A parameter name holds 16 ASCII characters (NUL-terminated only when shorter)."""
+PARAM_INDEX_NONE = 65535
+"""PARAM_VALUE.param_index of a value not sent as part of a list (an answer to PARAM_SET)."""
+
+# MAV_PARAM_TYPE (PARAM_VALUE.param_type, PARAM_SET.param_type)
+MAV_PARAM_TYPE_UINT8 = 1
+MAV_PARAM_TYPE_INT8 = 2
+MAV_PARAM_TYPE_UINT16 = 3
+MAV_PARAM_TYPE_INT16 = 4
+MAV_PARAM_TYPE_UINT32 = 5
+MAV_PARAM_TYPE_INT32 = 6
+MAV_PARAM_TYPE_REAL32 = 9
 
 
 @dataclass(frozen=True, slots=True)
@@ -187,6 +204,50 @@ class SetPositionTargetLocalNed:
     yaw: float = 0.0
 
 
+@dataclass(frozen=True, slots=True)
+class ParamValue:
+    """PARAM_VALUE (22): one parameter, as the autopilot sends it (in a list, or alone).
+
+    ``param_value`` is the wire float: ArduPilot casts integer parameters to it; PX4 puts an
+    integer's bytes in it (see :meth:`companion.link.Link.fetch_params`)."""
+
+    param_id: str
+    param_value: float
+    param_type: int
+    param_count: int
+    param_index: int
+
+
+@dataclass(frozen=True, slots=True)
+class ParamRequestList:
+    """PARAM_REQUEST_LIST (21): ask for every parameter of a component."""
+
+    target_system: int
+    target_component: int
+
+
+@dataclass(frozen=True, slots=True)
+class ParamRequestRead:
+    """PARAM_REQUEST_READ (20): ask for one parameter, by ``param_index`` (or by name when the
+    index is -1)."""
+
+    target_system: int
+    target_component: int
+    param_id: str
+    param_index: int
+
+
+@dataclass(frozen=True, slots=True)
+class ParamSet:
+    """PARAM_SET (23): set one parameter (answered with its PARAM_VALUE)."""
+
+    target_system: int
+    target_component: int
+    param_id: str
+    param_value: float
+    param_type: int
+
+
 Telemetry = (
     Heartbeat
     | Attitude
@@ -197,7 +258,8 @@ Telemetry = (
 )
 """The messages an autopilot streams."""
 
-Message = Telemetry | CommandLong | CommandAck | StatusText | SetPositionTargetLocalNed
+Message = (Telemetry | CommandLong | CommandAck | StatusText | SetPositionTargetLocalNed | ParamValue
+           | ParamRequestList | ParamRequestRead | ParamSet)
 
 
 @dataclass(frozen=True, slots=True)

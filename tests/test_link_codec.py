@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import random
 import struct
 import time
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
 
 import pytest
 from hypothesis import given, settings
@@ -13,7 +18,13 @@ from pymavlink.dialects.v20 import common as mavlink2
 from samples import SAMPLES, assert_same
 
 from companion import link
+from companion.errors import ParamsIncomplete
 from companion.messages import (
+    MAV_PARAM_TYPE_REAL32,
+    MSG_ID_PARAM_REQUEST_LIST,
+    MSG_ID_PARAM_REQUEST_READ,
+    MSG_ID_PARAM_SET,
+    MSG_ID_PARAM_VALUE,
     Attitude,
     CommandAck,
     CommandLong,
@@ -21,12 +32,22 @@ from companion.messages import (
     HighresImu,
     LocalPositionNed,
     Message,
+    ParamRequestList,
+    ParamRequestRead,
+    ParamSet,
+    ParamValue,
     PositionTargetLocalNed,
     Received,
     ServoOutputRaw,
     SetPositionTargetLocalNed,
     StatusText,
 )
+from companion.profile import load_profile
+from companion.sim.serve import FakeAutopilot, ServeConfig
+from companion.tlog import TlogWriter, read_tlog_messages
+from companion.transport import open_transport
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def stream(messages: list[Message], system_id: int = 1, component_id: int = 1) -> list[bytes]:
@@ -274,9 +295,9 @@ def test_unknown_message_ids_are_skipped_and_counted() -> None:
 def test_messages_we_do_not_model_are_counted_as_other() -> None:
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
     status = mavlink2.MAVLink_sys_status_message(*([0] * 13)).pack(mav)
-    param = mavlink2.MAVLink_param_value_message(b"SR0_POSITION", 4.0, 9, 500, 1).pack(mav)
+    clock = mavlink2.MAVLink_system_time_message(1_700_000_000_000_000, 1234).pack(mav)
     frames = stream(SAMPLES[:2])
-    out, stats = parse_all(status + frames[0] + param + frames[1])
+    out, stats = parse_all(status + frames[0] + clock + frames[1])
     assert [type(r.message) for r in out] == [Heartbeat, Attitude]
     assert (stats.other, stats.frames, stats.messages) == (2, 4, 2)
 
@@ -395,3 +416,145 @@ def test_fast_decode_drops_a_second_imu_as_pymavlink_path_does() -> None:
     frame = bytes(imu.pack(mavlink2.MAVLink(file=None, srcSystem=1, srcComponent=1)))
     assert link.FrameDecoder().decode(frame) is link.Skipped.OTHER
     assert link.FrameDecoder(fast=False).decode(frame) is link.Skipped.OTHER
+
+
+# --- the parameter protocol -----------------------------------------------------------------
+
+
+PARAMS = [ParamValue("PSC_POSZ_P", 1.0, MAV_PARAM_TYPE_REAL32, 1234, 0),
+          ParamValue("ATC_ANG_YAW_P", 4.5, MAV_PARAM_TYPE_REAL32, 1234, 1233),
+          ParamValue("SIXTEEN_CHARS_ID", -0.25, MAV_PARAM_TYPE_REAL32, 3, 2),  # no NUL on the wire
+          ParamRequestList(1, 1),
+          ParamRequestRead(1, 1, "", 17),
+          ParamRequestRead(1, 0, "PSC_VELZ_P", -1),
+          ParamSet(1, 1, "MOT_PWM_MIN", 1000.0, 4)]
+
+
+@pytest.mark.parametrize("message", PARAMS, ids=lambda m: f"{type(m).__name__}-{getattr(m, 'param_id', '')}")
+def test_parameter_messages_round_trip_through_the_parser(message: Message) -> None:
+    frame = link.encode(message, system_id=1, component_id=1, seq=3)
+    assert int.from_bytes(frame[7:10], "little") == {
+        ParamValue: MSG_ID_PARAM_VALUE, ParamRequestList: MSG_ID_PARAM_REQUEST_LIST,
+        ParamRequestRead: MSG_ID_PARAM_REQUEST_READ, ParamSet: MSG_ID_PARAM_SET}[type(message)]
+    out = link.Parser().feed(frame)
+    assert out == [Received(1, 1, message)]
+    name = getattr(out[0].message, "param_id", "")
+    assert isinstance(name, str) and "\x00" not in name
+    # pymavlink's own decode (the slow path) agrees with the fast one
+    assert link.FrameDecoder(fast=False).decode(frame) == link.FrameDecoder().decode(frame)
+
+
+def test_a_parameter_name_that_does_not_fit_is_refused() -> None:
+    for bad in ("SEVENTEEN_CHARS_X", "PSC_PÖSZ_P", "A\x00B"):
+        with pytest.raises(ValueError, match="param_id"):
+            link.encode(ParamSet(1, 1, bad, 1.0, MAV_PARAM_TYPE_REAL32), system_id=1, component_id=1, seq=0)
+
+
+def test_param_value_is_read_back_from_a_tlog(tmp_path: Path) -> None:
+    path = tmp_path / "params.tlog"
+    with TlogWriter(path) as w:
+        w.write(1_000, Heartbeat(2, 3, 0, 4, 4), system_id=1, component_id=1)
+        w.write(2_000, ParamValue("PSC_POSZ_P", 1.0, MAV_PARAM_TYPE_REAL32, 2, 0), system_id=1,
+                component_id=1)
+        w.write(3_000, ParamValue("ATC_ANG_YAW_P", 4.5, MAV_PARAM_TYPE_REAL32, 2, 1), system_id=1,
+                component_id=1)
+    params = [r for r in read_tlog_messages(path) if isinstance(r.received.message, ParamValue)]
+    assert [(r.t_us, r.received.message) for r in params] == [
+        (2_000, ParamValue("PSC_POSZ_P", 1.0, MAV_PARAM_TYPE_REAL32, 2, 0)),
+        (3_000, ParamValue("ATC_ANG_YAW_P", 4.5, MAV_PARAM_TYPE_REAL32, 2, 1))]
+
+
+@contextlib.asynccontextmanager
+async def _fake_and_link(profile: str, **config: Any) -> AsyncIterator[tuple[FakeAutopilot, link.Link]]:
+    """The fake autopilot serving TCP (as ArduPilot SITL does) and a Link connected to it."""
+    server = await open_transport("tcpin:127.0.0.1:0")
+    port = server.local_address[1]  # type: ignore[attr-defined]
+    fake = FakeAutopilot(ServeConfig(profile=load_profile(ROOT / "airframes" / profile),
+                                     duration_s=30.0, **config), server)
+    task = asyncio.create_task(fake.run())
+    try:
+        async with link.Link(link.LinkConfig(f"tcp:127.0.0.1:{port}")) as lk:
+            while lk.target is None:
+                await asyncio.sleep(0.02)
+            yield fake, lk
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        await server.close()
+
+
+@pytest.mark.parametrize("profile", ["f550-hexa.yaml", "qdrone-base.yaml"])  # ArduPilot, PX4
+def test_fetch_params_gets_every_parameter_of_the_fake_over_a_socket(profile: str) -> None:
+    async def main() -> tuple[dict[str, float], dict[str, tuple[float, int]], float]:
+        async with _fake_and_link(profile) as (fake, lk):
+            t0 = time.monotonic()
+            got = await lk.fetch_params(timeout_s=10.0)
+            return got, fake.params, time.monotonic() - t0
+
+    got, expected, took = asyncio.run(main())
+    assert got == {name: value for name, (value, _) in expected.items()}
+    assert len(got) >= 10 and took < 2.0  # whole at once: no quiet wait
+    # PX4's integers come bytewise in the float: decoded to their value
+    assert got.get("MOT_PWM_MIN", got.get("PWM_MAIN_MIN1")) == 1000.0
+
+
+def test_fetch_params_asks_again_by_index_for_what_the_list_lost() -> None:
+    async def main() -> tuple[dict[str, float], list[int]]:
+        async with _fake_and_link("f550-hexa.yaml") as (fake, lk):
+            fake.drop_params = {0, 3, 10}
+            got = await lk.fetch_params(timeout_s=10.0, quiet_s=0.3)
+            return got, [i for i in range(len(fake.params)) if i in fake.drop_params]
+
+    got, dropped = asyncio.run(main())
+    assert dropped == [0, 3, 10] and {"SYSID_THISMAV", "MOT_PWM_MAX", "ATC_RAT_YAW_I"} <= set(got)
+
+
+def test_fetch_params_says_how_many_are_missing_when_they_never_come() -> None:
+    async def main() -> ParamsIncomplete:
+        async with _fake_and_link("f550-hexa.yaml") as (fake, lk):
+            fake.drop_params = {2, 5}
+            names = list(fake.params)
+            fake.params = {n: fake.params[n] for n in names}
+            # the re-requests by index go unanswered too: the fake's indexes 2 and 5 vanish
+            original = fake._param_value
+
+            def lossy(names: list[str], i: int) -> ParamValue:
+                return original(names, 0) if i in (2, 5) else original(names, i)
+
+            fake._param_value = lossy  # type: ignore[method-assign]
+            with pytest.raises(ParamsIncomplete) as err:
+                await lk.fetch_params(timeout_s=10.0, rounds=2, quiet_s=0.2)
+            return err.value
+
+    err = asyncio.run(main())
+    assert (err.missing, err.count) == (2, 11) and "2 of 11 parameters missing" in str(err)
+
+
+def test_fetch_params_times_out_naming_no_answer() -> None:
+    async def main() -> ParamsIncomplete:
+        async with _fake_and_link("f550-hexa.yaml") as (fake, lk):
+            fake.drop_params = set(range(len(fake.params)))
+            fake.params = {}  # nothing to answer a read by index either
+            with pytest.raises(ParamsIncomplete) as err:
+                await lk.fetch_params(timeout_s=1.0, quiet_s=0.2)
+            return err.value
+
+    err = asyncio.run(main())
+    assert err.count is None and "no PARAM_VALUE" in str(err)
+
+
+def test_the_fake_answers_param_set_with_the_new_value_outside_the_list() -> None:
+    async def main() -> tuple[ParamValue, float]:
+        async with _fake_and_link("qdrone-base.yaml") as (fake, lk):  # PX4: an integer, bytewise
+            assert lk.target is not None
+            bytewise = struct.unpack("<f", struct.pack("<i", 1075))[0]
+            await lk.send(ParamSet(*lk.target, "PWM_MAIN_MIN1", bytewise, fake.params["PWM_MAIN_MIN1"][1]))
+            async with asyncio.timeout(3.0):
+                async for _, rx in lk.messages():
+                    if isinstance(rx.message, ParamValue):
+                        return rx.message, fake.params["PWM_MAIN_MIN1"][0]
+        raise AssertionError("no PARAM_VALUE")
+
+    echo, stored = asyncio.run(main())
+    assert (echo.param_id, echo.param_index, stored) == ("PWM_MAIN_MIN1", 65535, 1075.0)

@@ -65,6 +65,14 @@ DO_REPOSITION (192)   param2 = 1 (the change-mode flag, no    not in GUIDED and 
 anything else         UNSUPPORTED                             UNSUPPORTED
 ===================== ======================================= =====================================
 
+Parameters: a handful (:func:`fake_params`: the position and yaw controller gains at the
+flavour's defaults, the system id, the motor count and PWM range from the profile) answer
+PARAM_REQUEST_LIST (every one, in index order), PARAM_REQUEST_READ (by index, or by name with
+index -1) and PARAM_SET (the new value, index 65535, as both do); PX4's integers are sent
+bytewise in the float, ArduPilot's cast to it (their own encodings). :attr:`FakeAutopilot.params`
+holds them; ``drop_params`` leaves those indexes out of a list (re-requests by index still
+answer).
+
 SET_POSITION_TARGET_LOCAL_NED (no ACK) is recorded; in ArduPilot GUIDED or PX4 OFFBOARD its
 position and velocity (MAV_FRAME_LOCAL_NED, fields not masked out) replace the simulated
 POSITION_TARGET_LOCAL_NED until the mode changes. PX4 leaves OFFBOARD for AUTO.LOITER when
@@ -84,6 +92,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import struct
 import time
 from collections import deque
 from collections.abc import Mapping
@@ -108,6 +117,10 @@ from companion.messages import (
     MAV_CMD_SET_MESSAGE_INTERVAL,
     MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
     MAV_MODE_FLAG_SAFETY_ARMED,
+    MAV_PARAM_TYPE_INT8,
+    MAV_PARAM_TYPE_INT16,
+    MAV_PARAM_TYPE_INT32,
+    MAV_PARAM_TYPE_REAL32,
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_CANCELLED,
     MAV_RESULT_DENIED,
@@ -130,6 +143,10 @@ from companion.messages import (
     HighresImu,
     LocalPositionNed,
     Message,
+    ParamRequestList,
+    ParamRequestRead,
+    ParamSet,
+    ParamValue,
     PositionTargetLocalNed,
     Received,
     ServoOutputRaw,
@@ -155,6 +172,7 @@ __all__ = [
     "Script",
     "ScriptEvent",
     "ServeConfig",
+    "fake_params",
 ]
 
 Answer = Literal["accept", "deny", "fail", "temporarily_rejected", "unsupported", "in_progress", "ignore"]
@@ -471,6 +489,10 @@ class FakeAutopilot:
         self._gripper_pending: tuple[int, tuple[int, int], float, int] | None = None  # action, to, due, gen
         self._finals_lost = 0  # final answers withheld by a lose_final policy
         self._in_progress: dict[int, tuple[tuple[int, int], float, int]] = {}  # cmd → to, next, gen
+        self.params: dict[str, tuple[float, int]] = dict(fake_params(p, self.flavour, config.system_id))
+        """Parameter name → (value, MAV_PARAM_TYPE), in index order."""
+        self.drop_params: set[int] = set()
+        """Indexes left out of the answer to PARAM_REQUEST_LIST (as a lossy link would)."""
 
     # -- observable state ----------------------------------------------------------------------
 
@@ -805,6 +827,8 @@ class FakeAutopilot:
             self._on_command(rx, msg)
         elif isinstance(msg, SetPositionTargetLocalNed):
             self._on_setpoint(msg)
+        elif isinstance(msg, ParamRequestList | ParamRequestRead | ParamSet):
+            self._on_param(msg)
         elif isinstance(msg, StatusText):
             # an autopilot forwards a companion's STATUSTEXT to the ground station
             self.statustexts.append((time.monotonic(), msg))
@@ -969,6 +993,32 @@ class FakeAutopilot:
         self._ack(MAV_CMD_DO_GRIPPER, MAV_RESULT_IN_PROGRESS, to, progress=255)
         return None
 
+    def _on_param(self, msg: ParamRequestList | ParamRequestRead | ParamSet) -> None:
+        cfg = self.config
+        if msg.target_system not in (0, cfg.system_id) or msg.target_component not in (0, cfg.component_id):
+            return
+        names = list(self.params)
+        if isinstance(msg, ParamRequestList):
+            self._record("command", f"PARAM_REQUEST_LIST: sending {len(names)} parameters")
+            for i in range(len(names)):
+                if i not in self.drop_params:
+                    self._send(self._param_value(names, i))
+        elif isinstance(msg, ParamRequestRead):
+            i = msg.param_index if msg.param_index >= 0 else (
+                names.index(msg.param_id) if msg.param_id in names else -1)
+            if 0 <= i < len(names):
+                self._send(self._param_value(names, i))
+        elif msg.param_id in self.params:
+            kind = self.params[msg.param_id][1]
+            value = _param_wire(msg.param_value, kind, self.flavour, decode=True)
+            self.params[msg.param_id] = (value, kind)
+            self._record("state", f"parameter {msg.param_id} → {value:g}")
+            self._send(replace(self._param_value(names, names.index(msg.param_id)), param_index=65535))
+
+    def _param_value(self, names: list[str], i: int) -> ParamValue:
+        value, kind = self.params[names[i]]
+        return ParamValue(names[i], _param_wire(value, kind, self.flavour), kind, len(names), i)
+
     def _on_setpoint(self, sp: SetPositionTargetLocalNed) -> None:
         if sp.target_system not in (0, self.config.system_id):
             return
@@ -1056,6 +1106,41 @@ class FakeAutopilot:
 
 
 # -- pure helpers -----------------------------------------------------------------------------
+
+_FRAME_CLASS = {4: 1, 6: 2, 8: 3, 3: 7}  # ArduPilot FRAME_CLASS by motor count
+
+
+def fake_params(profile: Profile, flavour: Flavour,
+                system_id: int) -> tuple[tuple[str, tuple[float, int]], ...]:
+    """The fake's parameters, in index order: name → (value, MAV_PARAM_TYPE). The controller
+    gains are the flavour's defaults (ArduCopter 4.6, PX4 1.15), not the profile's loop model;
+    the system id, motor count and PWM range are the profile's."""
+    motors, lo, hi = len(profile.motors.spin), profile.motors.pwm_min, profile.motors.pwm_max
+    real, i8 = MAV_PARAM_TYPE_REAL32, MAV_PARAM_TYPE_INT8
+    i16, i32 = MAV_PARAM_TYPE_INT16, MAV_PARAM_TYPE_INT32
+    if flavour == "ardupilot":
+        table: tuple[tuple[str, float, int], ...] = (
+            ("SYSID_THISMAV", system_id, i16), ("FRAME_CLASS", _FRAME_CLASS.get(motors, 1), i8),
+            ("MOT_PWM_MIN", lo, i16), ("MOT_PWM_MAX", hi, i16), ("PSC_POSZ_P", 1.0, real),
+            ("PSC_VELZ_P", 5.0, real), ("PSC_ACCZ_P", 0.5, real), ("PSC_ACCZ_I", 1.0, real),
+            ("ATC_ANG_YAW_P", 4.5, real), ("ATC_RAT_YAW_P", 0.2, real), ("ATC_RAT_YAW_I", 0.02, real))
+    else:
+        table = (
+            ("MAV_SYS_ID", system_id, i32), ("CA_ROTOR_COUNT", motors, i32), ("PWM_MAIN_MIN1", lo, i32),
+            ("PWM_MAIN_MAX1", hi, i32), ("MPC_Z_P", 1.0, real), ("MPC_Z_VEL_P_ACC", 4.0, real),
+            ("MPC_Z_VEL_I_ACC", 2.0, real), ("MC_YAW_P", 2.8, real), ("MC_YAWRATE_P", 0.2, real),
+            ("MC_YAWRATE_I", 0.1, real))
+    return tuple((name, (float(value), kind)) for name, value, kind in table)
+
+
+def _param_wire(value: float, kind: int, flavour: Flavour, *, decode: bool = False) -> float:
+    """A parameter's float on the wire (or, ``decode``, its value from one): PX4 sends an
+    integer's bytes in it, ArduPilot casts it."""
+    if flavour != "px4" or kind == MAV_PARAM_TYPE_REAL32:
+        return float(value)
+    if decode:
+        return float(struct.unpack("<i", struct.pack("<f", value))[0])
+    return float(struct.unpack("<f", struct.pack("<i", round(value)))[0])
 
 
 def _default_mode(flavour: Flavour, allowed: tuple[str, ...]) -> str:
