@@ -164,9 +164,14 @@ def tid_signature(base: Profile, rate_hz: float, variants: Mapping[str, Variant]
     """sha256 of everything that defines the TID: the base's loops, mass and motors, the rate,
     the variant of every feature (defaults filled in) and the derivative choice."""
     t = TidTransform(base, base, rate_hz, dict(variants or {}))
-    loops = {n: {k: float(getattr(getattr(base.loops, n), k))
-                 for k in ("K_c", "K_d", "K_eq", "T_p", "T_1", "tau", "inertia")}
-             for n in ("altitude", "tilt", "yaw")}
+    loops: dict[str, dict[str, object]] = {
+        n: {k: float(getattr(getattr(base.loops, n), k))
+            for k in ("K_c", "K_d", "K_eq", "T_p", "T_1", "tau", "inertia")}
+        for n in ("altitude", "tilt", "yaw")}
+    for n, d in loops.items():  # a cascade base (PD bases keep the signatures they had)
+        c = getattr(base.loops, n).controller
+        if c is not None:
+            d["controller"] = asdict(c)
     m = base.motors
     text = json.dumps({
         "loops": loops, "mass_kg": float(base.mass_kg),

@@ -37,7 +37,7 @@ import numpy as np
 import yaml
 
 from companion.errors import ProfileError
-from companion.loopmodel import closed_loop_poles
+from companion.loopmodel import Cascade, Pid, Poly, closed_loop_poles
 
 AutopilotKind = Literal["px4", "ardupilot", "auto"]
 HoldMethod = Literal["auto", "loiter", "brake", "guided", "reposition", "offboard"]
@@ -78,11 +78,28 @@ class Loop:
     tau: float
     inertia: float
     assumed: bool
+    #: the autopilot's own cascade where the profile gives one (then K_c and K_d are NaN: the
+    #: loop has no PD gains); None for the paper's PD loop u = K_c e + K_d ė
+    controller: Cascade | None = None
 
     @property
     def K_p(self) -> float:
         """Propulsion gain, force (or torque) per unit of controller output: K_eq · M."""
         return self.K_eq * self.inertia
+
+    @property
+    def is_pd(self) -> bool:
+        """Whether the controller is the paper's PD (the simulator flies only those)."""
+        return self.controller is None
+
+    def controller_tf(self) -> tuple[Poly, Poly] | None:
+        """The cascade's C(s) as (numerator, denominator), or None for the PD loop."""
+        return None if self.controller is None else self.controller.tf()
+
+    def controller_polys(self) -> tuple[Poly, Poly]:
+        """C(s) as (numerator, denominator), the PD loop's K_d s + K_c included."""
+        c = self.controller_tf()
+        return c if c is not None else (np.array([self.K_d, self.K_c]), np.array([1.0]))
 
 
 @dataclass(frozen=True, slots=True)
@@ -215,8 +232,10 @@ def parse_profile(text: str, path: str | Path = "<string>") -> Profile:
         "",
         required={"name", "autopilot", "mass_kg", "loops", "streams", "hold", "release",
                   "safety", "motors"},
-        optional={"description"},
+        optional={"description", "identification"},
     )
+    if "identification" in top:
+        _plain_data(r, r.mapping(top["identification"], "identification"), "identification")
     mass = r.in_range(top, "mass_kg", "", MASS_KG, "kg")
     autopilot = r.choice(top, "autopilot", ("px4", "ardupilot", "auto"))
     loops_raw = r.mapping(top["loops"], "loops")
@@ -243,14 +262,19 @@ def parse_profile(text: str, path: str | Path = "<string>") -> Profile:
 
 def _loop(r: _Reader, raw: object, key: str, *, mass: float | None) -> Loop:
     m = r.mapping(raw, key)
-    names = {"K_c", "K_d", "K_eq", "T_p", "T_1", "tau", "assumed"}
+    cascade = "controller" in m
+    names = {"K_eq", "T_p", "T_1", "tau", "assumed"} | ({"controller"} if cascade else {"K_c", "K_d"})
     if mass is None:
         names.add("inertia_kg_m2")
-    r.keys(m, key, required=names)
+    r.keys(m, key, required=names, optional={"identified"})
+    if "identified" in m:
+        _plain_data(r, m["identified"], f"{key}.identified")
+    controller = _cascade(r, m["controller"], f"{key}.controller") if cascade else None
     loop = Loop(
-        K_c=r.in_range(m, "K_c", key, GAIN),
-        K_d=r.in_range(m, "K_d", key, GAIN,
-                       note="the model is a PD loop: K_d = 0 makes the TID controller ratio improper"),
+        K_c=math.nan if cascade else r.in_range(m, "K_c", key, GAIN),
+        K_d=math.nan if cascade else r.in_range(
+            m, "K_d", key, GAIN,
+            note="the model is a PD loop: K_d = 0 makes the TID controller ratio improper"),
         K_eq=r.in_range(m, "K_eq", key, GAIN),
         T_p=r.in_range(m, "T_p", key, TIME_CONSTANT_S, "s"),
         T_1=r.in_range(m, "T_1", key, TIME_CONSTANT_S, "s"),
@@ -258,11 +282,12 @@ def _loop(r: _Reader, raw: object, key: str, *, mass: float | None) -> Loop:
         inertia=mass if mass is not None else r.in_range(m, "inertia_kg_m2", key, INERTIA_KG_M2,
                                                           "kg·m²"),
         assumed=r.boolean(m, "assumed", key),
+        controller=controller,
     )
     try:
         with np.errstate(all="ignore"):
             poles = closed_loop_poles(loop.K_c, loop.K_d, loop.K_eq, loop.T_p, T_1=loop.T_1,
-                                      tau=loop.tau)
+                                      tau=loop.tau, controller=loop.controller_tf())
         ok = poles.size > 0 and bool(np.all(np.isfinite(poles)))
     except (ArithmeticError, ValueError, np.linalg.LinAlgError):
         ok = False
@@ -277,11 +302,65 @@ def _loop(r: _Reader, raw: object, key: str, *, mass: float | None) -> Loop:
     if worst >= 0.0:
         raise ProfileError(
             r.path, key,
-            f"the identified loop with this PD controller is unstable (closed-loop pole with real"
+            f"the identified loop with this {'cascade' if cascade else 'PD'} controller is unstable"
+            f" (closed-loop pole with real"
             f" part {worst:+.3g} 1/s); expected parameters that fly: check K_c, K_d, K_eq, T_p,"
             f" T_1, tau",
         )
     return loop
+
+
+CONTROLLER_GAIN = (0.0, 1e6, True)  # a cascade's P, I, D: 0 switches a term off
+FILTER_HZ = (0.0, 1e4, True)  # a filter's cut-off: 0 is no filter
+
+
+def _pid(r: _Reader, raw: object, key: str) -> Pid:
+    m = r.mapping(raw, key)
+    r.keys(m, key, required={"P"}, optional={"I", "D", "error_hz", "d_hz", "target_hz", "ff"})
+
+    def opt(name: str, bounds: tuple[float, float, bool], unit: str = "") -> float:
+        return r.in_range(m, name, key, bounds, unit) if name in m else 0.0
+
+    return Pid(P=r.in_range(m, "P", key, GAIN), I=opt("I", CONTROLLER_GAIN),
+               D=opt("D", CONTROLLER_GAIN), error_hz=opt("error_hz", FILTER_HZ, "Hz"),
+               d_hz=opt("d_hz", FILTER_HZ, "Hz"), target_hz=opt("target_hz", FILTER_HZ, "Hz"),
+               ff=opt("ff", CONTROLLER_GAIN))
+
+
+def _cascade(r: _Reader, raw: object, key: str) -> Cascade:
+    m = r.mapping(raw, key)
+    r.keys(m, key, required={"kind", "outer_p", "rate", "rate_feedback_hz", "scale", "output_hz"},
+           optional={"accel", "accel_feedback_hz"})
+    r.choice(m, "kind", ("cascade",), key)
+    if "accel_feedback_hz" in m and "accel" not in m:
+        raise ProfileError(r.path, f"{key}.accel_feedback_hz",
+                           "an acceleration feedback filter without an accel stage; expected both or"
+                           " neither")
+    return Cascade(
+        outer_p=r.in_range(m, "outer_p", key, GAIN, "1/s"),
+        rate=_pid(r, m["rate"], f"{key}.rate"),
+        accel=_pid(r, m["accel"], f"{key}.accel") if "accel" in m else None,
+        rate_feedback_hz=r.in_range(m, "rate_feedback_hz", key, FILTER_HZ, "Hz"),
+        accel_feedback_hz=(r.in_range(m, "accel_feedback_hz", key, FILTER_HZ, "Hz")
+                           if "accel_feedback_hz" in m else 0.0),
+        scale=r.in_range(m, "scale", key, GAIN),
+        output_hz=r.in_range(m, "output_hz", key, FILTER_HZ, "Hz"),
+    )
+
+
+def _plain_data(r: _Reader, raw: object, key: str, depth: int = 0) -> None:
+    """A provenance record (what identified a number, how well): strings, numbers, booleans,
+    and lists or mappings of them, a few levels deep; nothing else."""
+    if depth > 4:
+        raise ProfileError(r.path, key, "nested too deeply; expected a flat record of the identification")
+    if isinstance(raw, dict):
+        for k, v in raw.items():
+            _plain_data(r, v, f"{key}.{k}", depth + 1)
+    elif isinstance(raw, list):
+        for i, v in enumerate(raw):
+            _plain_data(r, v, f"{key}[{i}]", depth + 1)
+    elif raw is not None and not isinstance(raw, str | int | float | bool):
+        raise ProfileError(r.path, key, f"expected text, a number or true/false, got {type(raw).__name__}")
 
 
 def _streams(r: _Reader, raw: object) -> Streams:

@@ -50,7 +50,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.errors import ProfileError
-from companion.loopmodel import Poly, impedance
+from companion.loopmodel import Poly, cancel_s, impedance, tf_mul
 from companion.profile import Loop, Profile
 from companion.sos import bilinear_zpk, sosfilt_zi, zpk2sos
 
@@ -104,12 +104,12 @@ def loop_ratio(air: Loop, base: Loop, variant: Variant, *, pade_order: int = 2) 
         return impedance(
             loop.K_c, loop.K_d, loop.K_eq, loop.T_p, loop.inertia,
             T_1=loop.T_1 if full else None, tau=loop.tau if full else 0.0, pade_order=pade_order,
+            controller=loop.controller_tf(),
         )
 
     z_a, d_a = imp(air)
     z_b, d_b = imp(base)
-    num = np.polymul(z_a, d_b)
-    den = np.polymul(d_a, z_b)
+    num, den = _leak(*cancel_s(*tf_mul((z_a, d_a), (d_b, z_b))))
     keep = {"eq14": None, "full": None, "eq15": 3, "eq17": 2, "none": None}[variant]
     if keep is not None:  # truncate to the lowest powers of s
         num, den = num[-keep:], den[-keep:]
@@ -118,12 +118,39 @@ def loop_ratio(air: Loop, base: Loop, variant: Variant, *, pade_order: int = 2) 
 
 
 def controller_ratio(air: Loop, base: Loop) -> TransferFunction:
-    """(K_cb + K_db s)/(K_ca + K_da s): the controller outputs for the same error.
+    """C_b(s) / C_a(s): the controller outputs for the same error; for two PD loops
+    (K_cb + K_db s)/(K_ca + K_da s), biproper because profiles require K_d > 0.
 
-    Biproper because profiles require K_d > 0 (the loops are PD loops).
+    Cascades (:class:`~companion.loopmodel.Cascade`) are biproper too: each stage's numerator
+    and denominator have the same degree except for the derivative and acceleration terms,
+    which their filters make proper.
     """
-    return TransferFunction(num=np.array([base.K_d, base.K_c]) / air.K_d,
-                            den=np.array([air.K_d, air.K_c]) / air.K_d)
+    if air.controller is None and base.controller is None:
+        return TransferFunction(num=np.array([base.K_d, base.K_c]) / air.K_d,
+                                den=np.array([air.K_d, air.K_c]) / air.K_d)
+    (bn, bd), (an, ad) = base.controller_polys(), air.controller_polys()
+    num, den = _leak(*cancel_s(*tf_mul((bn, bd), (ad, an))))
+    return TransferFunction(num=num / den[0], den=den / den[0])
+
+
+LEAK_RAD_S = 0.2
+"""Where a transform's pole at s = 0 goes (rad/s). An airframe whose loop integrates (ArduPilot's
+and PX4's cascades carry an I term) has no static error under a constant force, a PD base has
+one: their exact ratio grows without bound as s → 0. A pole at −0.2 rad/s instead keeps the gain
+within 3 % of the exact one above 0.8 rad/s (the slowest pulls, 4 s) and bounds the DC gain."""
+
+
+def _leak(num: Poly, den: Poly) -> tuple[Poly, Poly]:
+    """Replace each pole at s = 0 of num/den (den's trailing zeros) by one at −LEAK_RAD_S."""
+    k = 0
+    while k < len(den) - 1 and den[-1 - k] == 0.0:
+        k += 1
+    if not k:
+        return num, den
+    den = den[: len(den) - k]
+    for _ in range(k):
+        den = np.asarray(np.polymul(den, [1.0, LEAK_RAD_S]), dtype=np.float64)
+    return num, den
 
 
 # --------------------------------------------------------------------------------------------

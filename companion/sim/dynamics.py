@@ -314,6 +314,13 @@ def simulate_vehicle(
     then starts at 0 with sample ``discard``. ``motor_trim`` is each motor's command offset.
     """
     cfg = config if config is not None else VehicleConfig()
+    cascades = [name for name in ("altitude", "tilt", "yaw")
+                if not getattr(profile.loops, name).is_pd]
+    if cascades:
+        raise ValueError(
+            f"{profile.name}: the simulator flies the paper's PD loops, and this profile's "
+            f"{', '.join(cascades)} loop(s) are an autopilot's cascade; fly it on its SITL or its "
+            f"own autopilot instead")
     n = forcing.n
     dt = 1.0 / rate_hz
     loops = profile.loops
