@@ -273,6 +273,9 @@ def build_parser() -> argparse.ArgumentParser:
     from companion.replay import register as register_replay
     register_replay(sub)
 
+    from companion.identifycli import register as register_identify
+    register_identify(sub)
+
     p = sub.add_parser("demo", help="run the service against the built-in simulated autopilot")
     p.add_argument("--airframe", default="f550-hexa",
                    help="a shipped airframe's name or a profile path (default %(default)s)")
