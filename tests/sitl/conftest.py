@@ -1,0 +1,93 @@
+"""The SITL tier: tests against a real ArduCopter SITL (``pytest -m sitl``).
+
+Every test in this folder carries the ``sitl`` marker. The launcher is ``$ARDUPILOT_SITL`` when
+set, else ``<repo>/../shared/sitl/arducopter-sitl``; without one, every ``sitl`` test is
+skipped with one line naming what is missing.
+
+Fixture ``sitl_factory``: ``sitl_factory(frame="+", instance=None, speedup=1.0, defaults=())``
+starts an :class:`ardupilot.ArduCopterSitl` (logs in the test's ``tmp_path``; ``instance=None``
+takes the lowest instance whose ports are free) and stops every one it started when the test
+ends, passed or failed.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+
+import pytest
+from ardupilot import ArduCopterSitl
+
+HERE = Path(__file__).resolve().parent
+DEFAULT_LAUNCHER = HERE.parents[1].parent / "shared" / "sitl" / "arducopter-sitl"
+MAX_INSTANCES = 20
+
+
+def find_launcher() -> tuple[Path | None, str]:
+    """The SITL launcher, or None and the reason to skip."""
+    configured = os.environ.get("ARDUPILOT_SITL")
+    if configured:
+        path = Path(configured)
+        if path.is_file() and os.access(path, os.X_OK):
+            return path, ""
+        return None, f"ArduCopter SITL not found: ARDUPILOT_SITL={configured} is not an executable file"
+    if DEFAULT_LAUNCHER.is_file() and os.access(DEFAULT_LAUNCHER, os.X_OK):
+        return DEFAULT_LAUNCHER, ""
+    return None, (
+        f"ArduCopter SITL not found: set ARDUPILOT_SITL or provide ../shared/sitl/arducopter-sitl "
+        f"({DEFAULT_LAUNCHER})"
+    )
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark this folder's tests ``sitl``; skip every ``sitl`` test when there is no SITL."""
+    launcher, reason = find_launcher()
+    for item in items:
+        if item.path.is_relative_to(HERE):
+            item.add_marker(pytest.mark.sitl)
+        if launcher is None and item.get_closest_marker("sitl") is not None:
+            item.add_marker(pytest.mark.skip(reason=reason))
+
+
+SitlFactory = Callable[..., ArduCopterSitl]
+
+
+@pytest.fixture
+def sitl_factory(tmp_path: Path) -> Iterator[SitlFactory]:
+    """Start SITLs for a test; all of them are stopped when it ends."""
+    launcher, reason = find_launcher()
+    if launcher is None:
+        pytest.skip(reason)
+    started: list[ArduCopterSitl] = []
+
+    def start(
+        frame: str = "+",
+        *,
+        instance: int | None = None,
+        speedup: float = 1.0,
+        defaults: Sequence[str | Path] = (),
+    ) -> ArduCopterSitl:
+        if instance is None:
+            taken = {s.instance for s in started}
+            free = [n for n in range(MAX_INSTANCES) if n not in taken and ArduCopterSitl.ports_free(n)]
+            if not free:
+                raise RuntimeError(f"no free SITL instance among 0..{MAX_INSTANCES - 1}")
+            instance = free[0]
+        sitl = ArduCopterSitl(
+            launcher,
+            tmp_path / f"sitl{instance}",
+            frame=frame,
+            instance=instance,
+            speedup=speedup,
+            defaults=defaults,
+        )
+        started.append(sitl)
+        sitl.start()
+        return sitl
+
+    try:
+        yield start
+    finally:
+        for sitl in reversed(started):
+            sitl.close()
