@@ -31,7 +31,7 @@ from companion.messages import (
 )
 from companion.profile import load_profile
 from companion.sim.serve import FakeAutopilot, ServeConfig
-from companion.tlog import read_tlog, read_tlog_messages
+from companion.tlog import TlogRecord, read_tlog, read_tlog_messages
 from companion.transport import open_transport
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -75,6 +75,15 @@ def fly(tmp_path: Path, during: Callable[[FakeAutopilot, list[str]], Awaitable[N
 
     report, fake = asyncio.run(main())
     return report, fake, events
+
+
+def intact(path: Path) -> list[TlogRecord]:
+    """Every message record of the tlog, which must have no corrupt or truncated record."""
+    reader = read_tlog(path)
+    records = list(reader)
+    assert reader.stats.corrupt == 0 and reader.stats.truncated == 0, reader.stats
+    assert records
+    return records
 
 
 async def until(events: list[str], text: str, timeout_s: float = 30.0) -> None:
@@ -147,9 +156,7 @@ def test_the_whole_excitation_is_flown_recorded_and_handed_back(tmp_path: Path) 
     assert all(abs(sp.x - x) < 1e-6 and abs(sp.y - y) < 1e-6 for sp in targets)
 
     # the tlog: standard records, every message both ways, the parameters first
-    records = read_tlog_messages(report.path)
-    stats = read_tlog(report.path).stats
-    assert stats.corrupt == 0 and stats.truncated == 0
+    records = intact(report.path)
     kinds = [type(r.received.message) for r in records]
     params = [r.received.message for r in records if isinstance(r.received.message, ParamValue)]
     assert {p.param_id for p in params} >= {"PSC_POSZ_P", "ATC_ANG_YAW_P"}
@@ -205,8 +212,7 @@ def test_a_mode_change_by_someone_else_aborts_and_nothing_more_is_sent(tmp_path:
     assert not [c for t, c in fake.commands if t > changed[0]]  # no DO_SET_MODE to fight the pilot
     assert report.segments and report.segments[-1].t_end_ms <= report.ended_ms
     assert report.ended_ms - report.started_ms < 10_000
-    records = read_tlog_messages(report.path)
-    assert read_tlog(report.path).stats.corrupt == 0
+    records = intact(report.path)
     assert any(isinstance(r.received.message, ParamValue) for r in records)
     assert json.loads(report.segments_path.read_text())["aborted"] == report.aborted  # type: ignore[union-attr]
 
@@ -223,7 +229,7 @@ def test_a_cut_link_aborts_and_the_hover_point_and_the_mode_are_restored_when_it
     x, y, z, yaw = report.hover
     last = fake.position_targets[-1][1]
     assert (last.x, last.y, last.z, last.yaw) == pytest.approx((x, y, z, yaw), abs=1e-5)
-    assert read_tlog(report.path).stats.corrupt == 0
+    assert intact(report.path)
 
 
 def test_a_disarm_aborts(tmp_path: Path) -> None:
