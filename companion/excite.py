@@ -17,8 +17,13 @@ The flight aborts at once on: a mode change by anybody else, a disarm, a height 
 minimum, telemetry older than ``stale_s``, a position error beyond ``max_error_m`` from the
 commanded point, a lost link. After a mode change by someone else, or a disarm, nothing more is
 sent (the pilot or the ground station has the vehicle); otherwise the hover point is commanded
-again and the original mode restored. Only ArduPilot GUIDED is flown (it may be entered from
-LOITER, POSHOLD or BRAKE, and is left for that mode at the end); PX4 is refused.
+again and the original mode restored.
+
+ArduPilot flies in GUIDED (entered from LOITER, POSHOLD or BRAKE, and left for that mode at the
+end). PX4 flies in OFFBOARD, which it enters only with a setpoint stream already coming (more
+than 2 Hz) and leaves for its failsafe when the stream stops: the hover point is streamed at
+10 Hz (:data:`KEEPALIVE_MS`) for :data:`PX4_PRESTREAM_S` before the switch from POSCTL or
+AUTO.LOITER, and on, at the hover point, until the switch back has been seen.
 """
 
 from __future__ import annotations
@@ -52,7 +57,7 @@ from companion.messages import (
     SetPositionTargetLocalNed,
 )
 from companion.tlog import TlogWriter
-from companion.vehicle import flavour_of, is_armed, mode_name, set_mode_params
+from companion.vehicle import Flavour, flavour_of, is_armed, mode_name, set_mode_params
 
 __all__ = [
     "AXES",
@@ -77,8 +82,14 @@ MAV_FRAME_LOCAL_NED = 1
 TYPE_MASK_POSITION_YAW = 0b1001_1111_1000
 """POSITION_TARGET_TYPEMASK: use x, y, z and yaw; ignore velocity (bits 3-5), acceleration
 (6-8) and yaw rate (11)."""
-TAKE_OVER_FROM = ("GUIDED", "LOITER", "POSHOLD", "BRAKE")
-"""The ArduPilot modes the excitation may switch to GUIDED from (and back to at the end)."""
+TAKE_OVER_FROM: dict[Flavour, tuple[str, ...]] = {
+    "ardupilot": ("GUIDED", "LOITER", "POSHOLD", "BRAKE"), "px4": ("POSCTL", "AUTO.LOITER")}
+"""The modes the excitation may take the vehicle from (and gives it back to at the end). Not PX4
+OFFBOARD: someone else streams its setpoints."""
+FLY_IN: dict[Flavour, str] = {"ardupilot": "GUIDED", "px4": "OFFBOARD"}
+"""The mode the excitation flies in."""
+PX4_PRESTREAM_S = 1.0
+"""PX4: the setpoint stream runs this long before the switch to OFFBOARD."""
 STREAMS = (
     StreamRequest(MSG_ID_ATTITUDE, "ATTITUDE", 250.0),
     StreamRequest(MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED", 100.0),
@@ -186,8 +197,9 @@ async def fly_excitation(connection: str, out: Path, *, axes: Sequence[str] = AX
     """Fly the excitation of :func:`excitation_plan` on the hovering vehicle at ``connection``
     (``tcp:127.0.0.1:5762``, ``udpin:0.0.0.0:14550``...) and record it into the tlog ``out``.
 
-    Requires an ArduPilot vehicle, armed, higher than ``min_height_m`` (LOCAL_POSITION_NED),
-    in GUIDED or a mode of :data:`TAKE_OVER_FROM`; raises :class:`ExcitationRefused` otherwise
+    Requires a vehicle armed, higher than ``min_height_m`` (LOCAL_POSITION_NED), in a mode of
+    :data:`TAKE_OVER_FROM` (ArduPilot: flown in GUIDED; PX4: in OFFBOARD, the hover point
+    streamed first); raises :class:`ExcitationRefused` otherwise
     (nothing flown), :class:`~companion.errors.LinkLost` when no autopilot answers,
     :class:`~companion.errors.ParamsIncomplete` when the parameters do not all come. Once
     flying, it does not raise for what the vehicle or the link does: the report's ``aborted``
@@ -244,7 +256,10 @@ class _Flight:
         self.attitude_mono = 0.0
         self.position: LocalPositionNed | None = None
         self.position_mono = 0.0
-        self.owned = False  # GUIDED is ours: any other mode now is someone else's doing
+        self.flavour: Flavour = "ardupilot"
+        self.owned = False  # the mode we fly in is ours: any other mode now is someone else's doing
+        self.streaming: tuple[float, float, float, float] | None = None  # PX4: the target kept alive
+        self.sent_mono = 0.0
         self.target: tuple[float, float, float] | None = None  # the commanded point (NED)
         self.abort: str | None = None
         self.counting = False
@@ -274,8 +289,8 @@ class _Flight:
             return
         if not is_armed(hb):
             self.abort = "disarmed"
-        elif hb.custom_mode != _GUIDED:
-            self.abort = f"mode changed to {mode_name('ardupilot', hb.custom_mode)} by someone else"
+        elif mode_name(self.flavour, hb.custom_mode) != FLY_IN[self.flavour]:
+            self.abort = f"mode changed to {mode_name(self.flavour, hb.custom_mode)} by someone else"
 
     def _check_position(self, p: LocalPositionNed) -> None:
         if not self.owned or self.abort is not None:
@@ -302,12 +317,12 @@ class _Flight:
         hb = self.heartbeat
         assert hb is not None and link.target is not None
         flavour = flavour_of(hb.autopilot)
-        if flavour != "ardupilot":
-            raise ExcitationRefused(
-                "PX4 (OFFBOARD, which needs a setpoint stream started before the switch) is not "
-                "supported yet: fly the excitation on ArduPilot GUIDED" if flavour == "px4" else
-                f"autopilot type {hb.autopilot} is neither ArduPilot nor PX4")
-        self.say(f"bound to ArduPilot {link.target[0]}/{link.target[1]} on {connection}")
+        if flavour is None:
+            raise ExcitationRefused(f"autopilot type {hb.autopilot} is neither ArduPilot nor PX4")
+        self.flavour = flavour
+        fly_in, take_over = FLY_IN[flavour], TAKE_OVER_FROM[flavour]
+        self.say(f"bound to {'PX4' if flavour == 'px4' else 'ArduPilot'} {link.target[0]}/{link.target[1]} "
+                 f"on {connection}")
         params = await link.fetch_params(timeout_s=params_timeout_s)
         self.say(f"read {len(params)} parameters")
         await self._wait_for(self._fresh, _TELEMETRY_S, ExcitationRefused(
@@ -315,26 +330,36 @@ class _Flight:
             "(LOCAL_POSITION_NED needs an EKF origin)"))
         hb, att, pos = self.heartbeat, self.attitude, self.position
         assert hb is not None and att is not None and pos is not None
-        original = mode_name("ardupilot", hb.custom_mode)
+        original = mode_name(flavour, hb.custom_mode)
         if not is_armed(hb):
             raise ExcitationRefused("the vehicle is not armed")
         if -pos.z < self.min_height_m:
             raise ExcitationRefused(f"height {-pos.z:.2f} m is below the minimum {self.min_height_m:g} m")
-        if original not in TAKE_OVER_FROM:
-            raise ExcitationRefused(f"mode {original}: expected one of {', '.join(TAKE_OVER_FROM)}")
+        if original not in take_over:
+            raise ExcitationRefused(f"mode {original}: expected one of {', '.join(take_over)}")
         hover = (pos.x, pos.y, pos.z, att.yaw)
         self.say(f"hover point x {pos.x:.2f} y {pos.y:.2f} z {pos.z:.2f} m, yaw "
                  f"{math.degrees(att.yaw):.1f} deg, in {original}")
-        if original != "GUIDED":
-            if not await self._set_mode("GUIDED"):
-                raise ExcitationRefused(f"the switch from {original} to GUIDED was not taken")
-            self.say(f"{original} → GUIDED")
-        self.owned = True
-        self.target = hover[:3]
-        started, ended, segments = await self._fly(hover)
-        if self.abort is not None:
-            self.say(f"aborted: {self.abort}")
-        await self._restore(hover, original)
+        keepalive = asyncio.create_task(self._keepalive(), name="excite keepalive")
+        try:
+            if flavour == "px4":
+                self.streaming = hover
+                await asyncio.sleep(PX4_PRESTREAM_S)  # OFFBOARD is refused without a stream
+            if original != fly_in:
+                if not await self._set_mode(fly_in):
+                    raise ExcitationRefused(f"the switch from {original} to {fly_in} was not taken")
+                self.say(f"{original} → {fly_in}")
+            self.owned = True
+            self.target = hover[:3]
+            started, ended, segments = await self._fly(hover)
+            if self.abort is not None:
+                self.say(f"aborted: {self.abort}")
+            await self._restore(hover, original)
+        finally:
+            self.streaming = None
+            keepalive.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await keepalive
         span = max(ended - started, 1) / 1000.0
         rates = {_STREAM_NAMES[i]: round(n / span, 1) for i, n in sorted(self.counts.items())}
         return ExcitationReport(out, self.axes, started, ended, segments, self.abort, len(params),
@@ -370,6 +395,8 @@ class _Flight:
             target = _target(hover, self.plan[i] if i >= 0 else None)
             if target != last_target or now_ms - last_sent >= KEEPALIVE_MS:
                 self.target = target[:3]
+                if self.streaming is not None:
+                    self.streaming = target
                 await self._send_target(now_ms, target)
                 last_sent, last_target = now_ms, target
             self.wake.clear()
@@ -399,8 +426,19 @@ class _Flight:
                 self.abort = f"telemetry stale: no {name} for {now - mono:.2f} s (limit {self.stale_s:g} s)"
                 return
 
+    async def _keepalive(self) -> None:
+        """PX4: send the streamed target whenever none has gone for :data:`KEEPALIVE_MS` (before
+        the switch to OFFBOARD, while switching back; the flight loop sends its own)."""
+        loop = asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(KEEPALIVE_MS / 4000.0)
+            target = self.streaming
+            if target is not None and loop.time() - self.sent_mono >= KEEPALIVE_MS / 1000.0:
+                await self._send_target(self.attitude.time_boot_ms if self.attitude else 0, target)
+
     async def _send_target(self, now_ms: int, target: tuple[float, float, float, float]) -> bool:
         assert self.link.target is not None
+        self.sent_mono = asyncio.get_running_loop().time()
         x, y, z, yaw = target
         return await self.link.send(SetPositionTargetLocalNed(
             now_ms, self.link.target[0], self.link.target[1], MAV_FRAME_LOCAL_NED, TYPE_MASK_POSITION_YAW,
@@ -414,30 +452,36 @@ class _Flight:
             with contextlib.suppress(TimeoutError):
                 await self._wait_for(self._fresh, RESTORE_WAIT_S, TimeoutError())
         hb = self.heartbeat
-        still_ours = hb is not None and is_armed(hb) and hb.custom_mode == _GUIDED
+        fly_in = FLY_IN[self.flavour]
+        still_ours = hb is not None and is_armed(hb) and mode_name(self.flavour, hb.custom_mode) == fly_in
         self.owned = False
         if not still_ours:
-            self.say("not restoring: the vehicle is no longer in our GUIDED")
+            self.streaming = None
+            self.say(f"not restoring: the vehicle is no longer in our {fly_in}")
             return
         assert self.attitude is not None
+        if self.streaming is not None:
+            self.streaming = hover
         for _ in range(RESTORE_TARGETS):  # no acknowledgement for a target: send it a few times
             await self._send_target(self.attitude.time_boot_ms, hover)
             await asyncio.sleep(KEEPALIVE_MS / 1000.0)
         self.say("hover point commanded again")
-        if original != "GUIDED":
+        if original != fly_in:
             if await self._set_mode(original):
-                self.say(f"GUIDED → {original}")
+                self.say(f"{fly_in} → {original}")
             else:
-                self.say(f"could not switch back to {original}: the vehicle holds the hover point in GUIDED")
+                self.say(f"could not switch back to {original}: the vehicle holds the hover point in {fly_in}"
+                         + (" until PX4's offboard-loss failsafe" if self.flavour == "px4" else ""))
+        self.streaming = None
 
     async def _set_mode(self, name: str) -> bool:
-        out = await self.link.command(MAV_CMD_DO_SET_MODE, set_mode_params("ardupilot", name))
+        out = await self.link.command(MAV_CMD_DO_SET_MODE, set_mode_params(self.flavour, name))
         if not out.ok:
             self.say(f"DO_SET_MODE {name}: {out.result.value}")
             return False
-        number = set_mode_params("ardupilot", name)[1]
         with contextlib.suppress(TimeoutError):
-            await self._wait_for(lambda: self.heartbeat is not None and self.heartbeat.custom_mode == number,
+            await self._wait_for(lambda: self.heartbeat is not None
+                                 and mode_name(self.flavour, self.heartbeat.custom_mode) == name,
                                  _MODE_S, TimeoutError())
             return True
         self.say(f"DO_SET_MODE {name} accepted but the heartbeat does not show it after {_MODE_S:g} s")
@@ -458,9 +502,6 @@ class _Flight:
                             await self.wake.wait()
         except TimeoutError:
             raise error from None
-
-
-_GUIDED = round(set_mode_params("ardupilot", "GUIDED")[1])
 
 
 def _target(hover: tuple[float, float, float, float],

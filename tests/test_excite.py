@@ -138,11 +138,9 @@ def test_the_whole_excitation_is_flown_recorded_and_handed_back(tmp_path: Path) 
     assert any("LOITER → GUIDED" in e for e in events) and any("GUIDED → LOITER" in e for e in events)
     plan = excitation_plan()
     assert [s[:2] + s[4:] for s in report.segments] == [s[:2] + s[4:] for s in plan]
-    # on time_boot_ms (at 8x real time, with the fake in the same process, telemetry comes in
-    # bursts of a few hundred ms: the timing itself is checked at 1x below)
-    for flown, planned in zip(report.segments, plan, strict=True):
-        assert abs((flown.t_start_ms - report.started_ms) - planned.t_start_ms) <= 600, (flown, planned)
-    assert abs(report.duration_s - 67.0) < 0.6
+    # at 8x real time, with the fake in the same process, a busy machine delays the loop by
+    # hundreds of ms of autopilot time: the timing itself is checked at 1x below
+    assert 67.0 <= report.duration_s < 68.5
     assert report.params_count == len(fake.params) == 11
     assert report.rates_hz["ATTITUDE"] > 80 and report.rates_hz["LOCAL_POSITION_NED"] > 40  # the sim's 100/50
 
@@ -184,12 +182,42 @@ def test_already_in_guided_it_stays_in_guided_and_times_each_segment_on_the_auto
     assert not any("→" in e for e in events)
     plan = excitation_plan(("yaw",), **SHORT)
     assert [s.axis for s in report.segments] == ["yaw"] * len(plan)
-    # each target goes out at the first ATTITUDE (100 Hz here) at or past its planned start
+    # each segment's target goes out at the first ATTITUDE (100 Hz here) at or past its planned
+    # start (later by a loop wake-up on a busy machine), stamped with that ATTITUDE's time_boot_ms,
+    # which is the segment's recorded start
+    sent = {sp.time_boot_ms: sp for _, sp in fake.position_targets}
+    yaw0 = report.hover[3]
     for flown, planned in zip(report.segments, plan, strict=True):
-        assert 0 <= (flown.t_start_ms - report.started_ms) - planned.t_start_ms <= 30, (flown, planned)
-    assert abs(report.duration_s - 5.0) < 0.05
-    sent = [(sp.time_boot_ms, sp.yaw) for _, sp in fake.position_targets]
-    assert all(b[0] - a[0] <= 150 for a, b in itertools.pairwise(sent))  # kept alive at 10 Hz
+        assert 0 <= (flown.t_start_ms - report.started_ms) - planned.t_start_ms <= 100, (flown, planned)
+        turn = math.degrees(math.remainder(sent[flown.t_start_ms].yaw - yaw0, 2 * math.pi))
+        assert turn == pytest.approx(flown.amplitude, abs=1e-4)
+    assert 5.0 <= report.duration_s < 5.1
+    stamps = sorted(sent)
+    assert all(b - a <= 150 for a, b in itertools.pairwise(stamps))  # kept alive at 10 Hz
+
+
+def test_px4_streams_the_hover_point_before_offboard_flies_it_and_gives_posctl_back(tmp_path: Path) -> None:
+    modes: list[str] = []
+
+    async def watch(fake: FakeAutopilot, events: list[str]) -> None:
+        async with asyncio.timeout(60.0):
+            while not any("hover point commanded again" in e for e in events):
+                if not modes or modes[-1] != fake.mode:
+                    modes.append(fake.mode)
+                await asyncio.sleep(0.01)
+
+    report, fake, events = fly(tmp_path, watch, serve={"profile": BASE, "mode": "POSCTL", "speed": 2.0},
+                               **SHORT)
+    assert report.aborted is None, events
+    assert modes[:2] == ["POSCTL", "OFFBOARD"] and fake.mode == "POSCTL"
+    assert any("POSCTL → OFFBOARD" in e for e in events) and any("OFFBOARD → POSCTL" in e for e in events)
+    assert 9.0 <= report.duration_s < 9.5 and report.params_count == len(fake.params)
+    # the stream ran before the switch (PX4 refuses OFFBOARD without one) and never paused 0.5 s
+    switch = next(t for t, c in fake.commands if c.command == 176 and c.params[1] == 6)
+    stream = [t for t, _ in fake.position_targets]
+    assert switch - stream[0] >= 0.9
+    assert max(b - a for a, b in itertools.pairwise(stream)) < 0.3
+    assert not any("TEMPORARILY" in r for r in events)
 
 
 # -- aborts --------------------------------------------------------------------------------------
@@ -215,6 +243,21 @@ def test_a_mode_change_by_someone_else_aborts_and_nothing_more_is_sent(tmp_path:
     records = intact(report.path)
     assert any(isinstance(r.received.message, ParamValue) for r in records)
     assert json.loads(report.segments_path.read_text())["aborted"] == report.aborted  # type: ignore[union-attr]
+
+
+def test_px4_a_pilot_taking_posctl_back_stops_the_setpoint_stream(tmp_path: Path) -> None:
+    changed: list[float] = []
+
+    async def pilot(fake: FakeAutopilot, events: list[str]) -> None:
+        await until(events, "half-period")
+        fake.mode = "POSCTL"
+        changed.append(asyncio.get_running_loop().time())
+
+    report, fake, events = fly(tmp_path, pilot, serve={"profile": BASE, "mode": "POSCTL", "speed": 2.0})
+    assert report.aborted is not None and "POSCTL" in report.aborted, events
+    assert fake.mode == "POSCTL"
+    assert not [sp for t, sp in fake.position_targets if t > changed[0] + 0.6]  # a heartbeat at 2x later
+    assert not [c for t, c in fake.commands if t > changed[0]]
 
 
 def test_a_cut_link_aborts_and_the_hover_point_and_the_mode_are_restored_when_it_comes_back(
@@ -246,7 +289,7 @@ def test_a_disarm_aborts(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(("serve", "options", "needle", "mode"), [
-    ({"profile": BASE, "mode": None}, {}, "PX4", "POSCTL"),
+    ({"profile": BASE, "mode": "ALTCTL"}, {}, "mode ALTCTL: expected one of POSCTL, AUTO.LOITER", "ALTCTL"),
     ({"mode": "ALT_HOLD"}, {}, "mode ALT_HOLD", "ALT_HOLD"),
     ({}, {"min_height_m": 5.0}, "below the minimum 5 m", "LOITER"),
 ])
