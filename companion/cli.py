@@ -43,11 +43,10 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 
 def _default_base() -> str:
-    """The shipped base profile: ./airframes/qdrone-base.yaml, else the one beside the package."""
-    local = Path("airframes/qdrone-base.yaml")
-    if local.exists():
-        return str(local)
-    return str(Path(__file__).resolve().parent.parent / "airframes" / "qdrone-base.yaml")
+    """The shipped base profile (:func:`companion.profile.default_base_path`)."""
+    from companion.profile import default_base_path
+
+    return default_base_path()
 
 
 def _rate(text: str) -> float:

@@ -33,6 +33,7 @@ import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from itertools import combinations
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +49,7 @@ from companion.messages import (
     HighresImu,
     LocalPositionNed,
     ParamValue,
+    PidTuning,
     PositionTargetLocalNed,
     ServoOutputRaw,
 )
@@ -103,6 +105,9 @@ class Flight:
     airborne: NDArray[np.bool_]
     segments: list[dict[str, object]] = field(default_factory=list)
     rates_hz: dict[str, float] = field(default_factory=dict)
+    #: ArduPilot's PID_TUNING output (ff + p + i + d) per axis (1 roll, 3 yaw, 4 accz), on the
+    #: grid, where the log has it (NaN outside its span)
+    pid_out: dict[int, Array] = field(default_factory=dict)
 
 
 _FRAME_CLASS_MOTORS = {1: 4, 2: 6, 3: 8, 4: 8, 5: 6, 7: 3, 12: 12, 14: 10}
@@ -125,6 +130,8 @@ def load_flight(path: str | Path, *, motors: int | None = None) -> Flight:
     imu: list[tuple[float, ...]] = []
     srv: list[tuple[float, ...]] = []
     tgt: list[tuple[float, ...]] = []
+    pid: dict[int, list[tuple[float, float]]] = {}
+    clock: list[tuple[float, float]] = []  # (logger µs, autopilot s) of the ATTITUDEs
     servo_wraps, last_servo = 0, -1.0
     for rec in read_tlog(p):
         rx = rec.received
@@ -137,6 +144,9 @@ def load_flight(path: str | Path, *, motors: int | None = None) -> Flight:
             flavour = flavour_of(m.autopilot)
         elif isinstance(m, Attitude):
             att.append((m.time_boot_ms / 1e3, m.roll, m.pitch, m.yaw, m.rollspeed, m.yawspeed))
+            clock.append((float(rec.t_us), m.time_boot_ms / 1e3))
+        elif isinstance(m, PidTuning):
+            pid.setdefault(m.axis, []).append((float(rec.t_us), m.ff + m.p + m.i + m.d))
         elif isinstance(m, LocalPositionNed):
             pos.append((m.time_boot_ms / 1e3, m.z, m.vz))
         elif isinstance(m, HighresImu):
@@ -217,7 +227,32 @@ def load_flight(path: str | Path, *, motors: int | None = None) -> Flight:
         path=str(p), flavour=flavour, params=params, t=t, z_up=z_up, vz_up=-col(a_pos, 2),
         a_up=-a_down, roll=roll, pitch=pitch, yaw=yaw, rollspeed=col(a_att, 4),
         yawspeed=col(a_att, 5), pwm=pwm, motors=n_motors, target_z_up=target,
-        airborne=airborne, segments=segments, rates_hz=rates)
+        airborne=airborne, segments=segments, rates_hz=rates,
+        pid_out=_pid_on_grid(pid, clock, t))
+
+
+def _pid_on_grid(pid: Mapping[int, list[tuple[float, float]]], clock: list[tuple[float, float]],
+                 t: Array) -> dict[int, Array]:
+    """PID_TUNING carries no timestamp: each is placed on the autopilot's clock by the logger's
+    stamps, through the line that maps the logger's clock onto the ATTITUDEs' (their offset, and
+    the rate at which simulated time runs), fitted to the earliest arrivals (a message is late,
+    never early)."""
+    out: dict[int, Array] = {}
+    if not pid or len(clock) < 100:
+        return out
+    c = np.array(clock)
+    a, b = np.polyfit(c[:, 0], c[:, 1], 1)
+    lateness = (a * c[:, 0] + b) - c[:, 1]
+    b -= float(np.percentile(lateness, 5.0))
+    for axis, rows in pid.items():
+        r = np.array(rows)
+        if r.shape[0] < 50:
+            continue
+        ts = a * r[:, 0] + b
+        order = np.argsort(ts, kind="stable")
+        out[axis] = np.asarray(np.interp(t, ts[order], r[order, 1], left=np.nan, right=np.nan),
+                               dtype=np.float64)
+    return out
 
 
 def _monotonic(a: Array) -> Array:
@@ -324,14 +359,53 @@ def controller_from_params(flavour: Flavour, loop: str, params: Mapping[str, flo
     return c, used
 
 
-def hover_thrust(flavour: Flavour, params: Mapping[str, float]) -> tuple[float, str]:
-    """The hover throttle / thrust (0–1) the altitude controller starts from, and its name."""
-    name = "MOT_THST_HOVER" if flavour == "ardupilot" else "MPC_THR_HOVER"
+def hover_thrust(flight: Flight) -> tuple[float, str, list[str]]:
+    """The hover throttle / thrust (0–1) the altitude controller's output reaches at hover, its
+    source and notes.
+
+    ArduPilot: ``MOT_THST_HOVER`` as last logged when the autopilot learns it in flight
+    (MOT_HOVER_LEARN ≠ 0, its default); with learning off the parameter may be stale, so the
+    throttle is worked out from the motors' hover PWM through ArduPilot's own thrust curve
+    (MOT_PWM_MIN/MAX, MOT_SPIN_MIN/MAX, MOT_THST_EXPO; battery and air-density compensation
+    left out). PX4: ``MPC_THR_HOVER``.
+    """
+    params = flight.params
+    name = "MOT_THST_HOVER" if flight.flavour == "ardupilot" else "MPC_THR_HOVER"
     v = params.get(name)
+    notes: list[str] = []
+    curve = _ardupilot_curve_hover(flight) if flight.flavour == "ardupilot" else None
+    if curve is not None:
+        notes.append(f"the motors' hover PWM through ArduPilot's thrust curve gives {curve:.3f}")
+    if flight.flavour == "ardupilot" and params.get("MOT_HOVER_LEARN", 2.0) == 0.0 and curve is not None:
+        notes.append(f"MOT_HOVER_LEARN is 0: {name} = {v} is not learned in flight, the thrust "
+                     f"curve's value is used")
+        return curve, "the hover PWM through the thrust curve", notes
     if v is None or not 0.05 <= v <= 0.95:
         raise IdentifyError(f"the log's parameters give {name} = {v}; expected the hover thrust "
                             f"between 0.05 and 0.95 (K_eq = g / hover thrust)")
-    return float(v), name
+    if curve is not None and abs(curve - v) > 0.15 * v:
+        notes.append(f"{name} {v:.3f} and the thrust curve's {curve:.3f} differ by more than 15 %: "
+                     f"check MOT_THST_EXPO and MOT_SPIN_*")
+    return float(v), name, notes
+
+
+def _ardupilot_curve_hover(flight: Flight) -> float | None:
+    """ArduPilot's throttle at hover from the motors' median airborne PWM (AP_MotorsMulticopter:
+    pwm = min + (max − min)(spin_min + (spin_max − spin_min) a), thrust = (1 − expo) a + expo a²)."""
+    p = flight.params
+    try:
+        lo = p.get("MOT_PWM_MIN") or 1000.0
+        hi = p.get("MOT_PWM_MAX") or 2000.0
+        s0, s1, expo = p["MOT_SPIN_MIN"], p["MOT_SPIN_MAX"], p["MOT_THST_EXPO"]
+    except KeyError:
+        return None
+    if not flight.airborne.any() or hi <= lo or s1 <= s0:
+        return None
+    pwm = float(np.median(np.mean(flight.pwm[flight.airborne], axis=1)))
+    act = ((pwm - lo) / (hi - lo) - s0) / (s1 - s0)
+    if not 0.0 < act < 1.0:
+        return None
+    return float((1.0 - expo) * act + expo * act * act)
 
 
 # --------------------------------------------------------------------------------------------
@@ -505,6 +579,10 @@ def identify(flight: Flight, *, mass_kg: float, axes: Iterable[str] = ("altitude
         if name in axes:
             try:
                 res, s = _attitude_loop(flight, name, alt, pwm_per_thr, inertia)
+                if not _stable(res.loop):
+                    raise IdentifyError(
+                        f"the fitted {name} plant with the autopilot's controller would be an "
+                        f"unstable loop, which the vehicle is not: the model is wrong ({res.notes[0]})")
                 results[name] = res
                 if name == "yaw":
                     spin = s
@@ -519,8 +597,9 @@ def identify(flight: Flight, *, mass_kg: float, axes: Iterable[str] = ("altitude
 
 def _altitude(flight: Flight, mass_kg: float) -> LoopResult:
     controller, used = controller_from_params(flight.flavour, "altitude", flight.params)
-    hover, hover_name = hover_thrust(flight.flavour, flight.params)
-    used[hover_name] = hover
+    hover, hover_name, hover_notes = hover_thrust(flight)
+    if hover_name in flight.params:
+        used[hover_name] = hover
     fit_m, hold_m, how = windows(flight, "altitude")
     for m, part in ((fit_m, "fitting"), (hold_m, "held-out")):
         zs = flight.z_up[m]
@@ -541,7 +620,8 @@ def _altitude(flight: Flight, mass_kg: float) -> LoopResult:
     loop = Loop(K_c=math.nan, K_d=math.nan, K_eq=GRAVITY / hover, T_p=fit.T_p,
                 T_1=min(max(fit.T_1, 1e-3), 100.0), tau=min(fit.tau, 1.0), inertia=mass_kg,
                 assumed=False, controller=controller)
-    notes = (f"K_eq = g / {hover_name}", "T_p, tau, T_1 fitted from the motors' mean PWM to the "
+    notes = (f"K_eq = g / hover throttle {hover:.4g} ({hover_name})", *hover_notes,
+             "T_p, tau, T_1 fitted from the motors' mean PWM to the "
              "vertical acceleration", f"controller read from {len(used) - 1} parameters",
              f"output filter {ARDUPILOT_THROTTLE_CUTOFF_HZ:g} Hz from ArduCopter's code"
              if flight.flavour == "ardupilot" else "no output filter")
@@ -566,30 +646,91 @@ def _attitude_loop(flight: Flight, name: str, alt: LoopResult, pwm_per_thr: floa
                 raise IdentifyError(f"the yaw moved {math.degrees(span):.1f}° in the {part} part "
                                     f"({how}); expected yaw steps of ±10°")
     dev = flight.pwm - np.mean(flight.pwm, axis=1, keepdims=True)
-    fit = fit_plant(dev, derivative(rate), rate, fit_m, hold_m)
+    accel = derivative(rate)
+    spin: tuple[int, ...] | None = None
+    gains = _mixer_gains(flight, name, dev)
+    if gains is not None:
+        # the controller's output, reconstructed from the motors through the gains PID_TUNING
+        # measured: the plant is then fitted in the controller's own units, no mixer assumed
+        fit = fit_plant(dev @ gains / float(gains @ gains), accel, rate, fit_m, hold_m)
+        k_eq = fit.k[0]
+        if name == "yaw" and int(np.sign(gains).sum()) == 0:
+            spin = tuple(int(v) for v in np.sign(gains))
+        how_k = (f"K_eq fitted on the {name} controller's output (ArduPilot's PID_TUNING: each "
+                 f"motor moves {np.mean(np.abs(gains)):.1f} µs per unit of it)")
+    elif name == "yaw":
+        # the motors' deviations from their mean span roll, pitch and yaw (and sum to zero):
+        # the yaw output moves them by ± the same amount, so find the balanced sign pattern
+        # that explains the yaw acceleration best, then fit the plant on Σ s_i pwm_i
+        pattern = _spin_pattern(dev, accel, rate, fit_m, alt.fit.T_p, alt.fit.tau)
+        fit = fit_plant(dev @ pattern, accel, rate, fit_m, hold_m)
+        if fit.k[0] < 0.0:
+            pattern, fit = -pattern, replace(fit, k=(-fit.k[0],))
+        spin = tuple(int(v) for v in pattern)
+        # ArduPilot's mixer: each motor's output moves by ±0.5 × the yaw output, so Σ s_i pwm_i
+        # moves by 0.5 N (PWM per throttle) per unit of it
+        k_eq = 0.5 * pwm_per_thr * flight.motors * fit.k[0]
+        how_k = f"K_eq = 0.5 × {flight.motors} motors × PWM per throttle ({pwm_per_thr:.1f}) × the fit's gain"
+    else:
+        fit = fit_plant(dev, accel, rate, fit_m, hold_m)
+        k = np.array(fit.k)
+        # ArduPilot's mixer: each motor gets factor_i × output, factors normalised to ±0.5
+        k_eq = 0.5 * pwm_per_thr * float(np.sum(k**2) / np.max(np.abs(k)))
+        how_k = f"K_eq = 0.5 × PWM per throttle ({pwm_per_thr:.1f}) × Σk²/max|k| (ArduPilot's mixer)"
     if fit.r2_holdout < MIN_R2:
         raise IdentifyError(f"the {name} plant fits poorly (held-out R² {fit.r2_holdout:.3f}, "
                             f"{how}); expected ≥ {MIN_R2}")
-    k = np.array(fit.k)
-    # ArduPilot's mixer: each motor gets factor_i × output, factors normalised to ±0.5
-    k_eq = 0.5 * pwm_per_thr * float(np.sum(k**2) / np.max(np.abs(k)))
-    spin: tuple[int, ...] | None = None
-    if name == "yaw":
-        strong = np.abs(k) > 0.3 * np.max(np.abs(k))
-        signs = np.where(k > 0.0, 1, -1)
-        if strong.all() and int(signs.sum()) == 0:
-            spin = tuple(int(s) for s in signs)
     guess = inertia if inertia is not None else _inertia_guess(name, alt.loop.inertia)
     loop = Loop(K_c=math.nan, K_d=math.nan, K_eq=k_eq, T_p=fit.T_p,
                 T_1=min(max(fit.T_1, 1e-3), 100.0), tau=min(fit.tau, 1.0), inertia=guess,
                 assumed=inertia is None, controller=controller)
-    notes = (f"K_eq = 0.5 × PWM per throttle ({pwm_per_thr:.1f}) × Σk²/max|k| (ArduPilot's mixer)",
-             "T_p, tau, T_1 fitted from each motor's PWM deviation to the "
-             f"{'yaw' if name == 'yaw' else 'roll'} acceleration",
+    notes = (how_k,
+             "T_p, tau, T_1 fitted from the motors' PWM deviations to the "
+             f"{'yaw' if name == 'yaw' else 'roll'} acceleration"
+             + (f", spin {''.join('+' if v > 0 else '-' for v in spin)} measured" if spin else ""),
              "inertia given" if inertia is not None else
              "inertia assumed: scaled from the base QDrone's by mass^(5/3); give --inertia-"
              f"{name} to replace it")
     return LoopResult(loop, fit, used, notes, how), spin
+
+
+def _mixer_gains(flight: Flight, name: str, dev: Array) -> Array | None:
+    """Each motor's PWM (about the motors' mean) per unit of the controller's output, from
+    ArduPilot's PID_TUNING where the log has it for this axis (yaw 3, roll 1), by least squares
+    over the airborne time; None without it, or where it does not explain the motors (R² < 0.9)."""
+    u = flight.pid_out.get(3 if name == "yaw" else 1)
+    if u is None:
+        return None
+    ok = np.isfinite(u) & flight.airborne
+    if ok.sum() < RATE_HZ * 10 or float(np.std(u[ok])) == 0.0:
+        return None
+    x = np.column_stack([u[ok], np.ones(int(ok.sum()))])
+    theta = np.linalg.lstsq(x, dev[ok], rcond=None)[0]
+    gains = np.asarray(theta[0], dtype=np.float64)
+    recon = dev[ok] @ gains / float(gains @ gains)
+    return gains if r2(u[ok], recon) >= MIN_R2 else None
+
+
+def _spin_pattern(dev: Array, accel: Array, rate: Array, fit: NDArray[np.bool_], T_p: float,
+                  tau: float) -> Array:
+    """The balanced ±1 pattern s (as many + as −, s_0 = +1) whose Σ s_i L(pwm_i) explains the
+    yaw acceleration best in least squares (with −rate/T_1 and a constant)."""
+    n = dev.shape[1]
+    if n % 2:
+        raise IdentifyError(f"{n} motors: the yaw mixer of an odd motor count (a tricopter's "
+                            f"tilting servo) is not modelled")
+    lagged = lag(dev, T_p, tau)[fit]
+    best: tuple[float, Array] | None = None
+    for rest in combinations(range(1, n), n // 2 - 1):
+        s = -np.ones(n)
+        s[[0, *rest]] = 1.0
+        x = np.column_stack([lagged @ s, -rate[fit], np.ones(int(fit.sum()))])
+        theta = np.linalg.lstsq(x, accel[fit], rcond=None)[0]
+        cost = float(np.sum((accel[fit] - x @ theta) ** 2))
+        if best is None or cost < best[0]:
+            best = (cost, s)
+    assert best is not None
+    return best[1]
 
 
 _BASE_INERTIA = {"yaw": 0.0148, "tilt": 0.0100}  # the QDrone's (airframes/qdrone-base.yaml), 1 kg
@@ -602,8 +743,10 @@ def _inertia_guess(name: str, mass_kg: float) -> float:
 
 def _assumed(flight: Flight, name: str, alt: LoopResult, inertia: float | None,
              fallback: Mapping[str, Loop] | None, reason: str) -> LoopResult:
-    """A loop the flight did not identify: the autopilot's controller where it can be read,
-    the plant from ``fallback`` (or the altitude's propulsion), marked assumed."""
+    """A loop the flight did not identify, marked assumed: the autopilot's controller (where its
+    parameters are in the log) on an attitude plant with the altitude's propulsion and a typical
+    multirotor's K_eq (40 rad/s² per unit), else ``fallback``'s loop (the base's), whichever
+    first makes a stable closed loop."""
     try:
         controller: Cascade | None
         controller, used = controller_from_params(flight.flavour, name, flight.params)
@@ -611,16 +754,28 @@ def _assumed(flight: Flight, name: str, alt: LoopResult, inertia: float | None,
         controller, used = None, {}
     fb = fallback.get(name) if fallback else None
     guess = inertia if inertia is not None else _inertia_guess(name, alt.loop.inertia)
-    if controller is None and fb is not None:
-        loop = replace(fb, inertia=guess, assumed=True)
-    else:
-        # an attitude plant with the altitude's propulsion; K_eq of a typical multirotor's
-        # attitude loop (rad/s² per unit of normalised output)
-        k_eq = fb.K_eq if fb is not None and fb.controller is not None else 40.0
-        loop = Loop(K_c=math.nan if controller else 4.0, K_d=math.nan if controller else 0.4,
-                    K_eq=k_eq, T_p=alt.loop.T_p, T_1=0.25, tau=alt.loop.tau, inertia=guess,
-                    assumed=True, controller=controller)
-    return LoopResult(loop, None, used, (f"assumed: {reason}",))
+    candidates: list[tuple[Loop, str]] = []
+    if controller is not None:
+        candidates.append((Loop(K_c=math.nan, K_d=math.nan, K_eq=40.0, T_p=alt.loop.T_p, T_1=0.25,
+                                tau=alt.loop.tau, inertia=guess, assumed=True, controller=controller),
+                           "the autopilot's controller on an assumed plant"))
+    if fb is not None:
+        candidates.append((replace(fb, inertia=guess, assumed=True), "the base's loop"))
+    for loop, what in candidates:
+        if _stable(loop):
+            return LoopResult(loop, None, used if loop.controller else {},
+                              (f"assumed: {reason}", f"{what}, inertia scaled by mass^(5/3)"))
+    raise IdentifyError(f"the {name} loop was not identified ({reason}) and no assumed loop is "
+                        f"stable with this autopilot's controller; expected a fallback loop")
+
+
+def _stable(loop: Loop) -> bool:
+    from companion.loopmodel import closed_loop_poles
+
+    with np.errstate(all="ignore"):
+        poles = closed_loop_poles(loop.K_c, loop.K_d, loop.K_eq, loop.T_p, T_1=loop.T_1,
+                                  tau=loop.tau, controller=loop.controller_tf())
+    return bool(poles.size and np.all(np.isfinite(poles)) and np.max(poles.real) < 0.0)
 
 
 # --------------------------------------------------------------------------------------------

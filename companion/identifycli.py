@@ -18,9 +18,10 @@ from typing import Any
 
 import yaml
 
+from companion.errors import ProfileError
 from companion.identify import Identified, IdentifyError, LoopResult, identify, load_flight
 from companion.loopmodel import Cascade, Pid
-from companion.profile import Loop, load_profile
+from companion.profile import Loop, default_base_path, load_profile
 
 _ARDUPILOT_SPIN = {(1, 0): (1, 1, -1, -1), (1, 1): (1, 1, -1, -1),  # quad + and X
                    (2, 0): (-1, 1, -1, 1, 1, -1), (2, 1): (-1, 1, -1, 1, 1, -1)}  # hexa + and X
@@ -135,8 +136,9 @@ def identify_to_profile(log: str | Path, out: str | Path, *, mass_kg: float, nam
     if autopilot is not None and autopilot != flight.flavour:
         raise IdentifyError(f"--autopilot {autopilot}: the log's autopilot says it is "
                             f"{flight.flavour}; expected the same")
+    base = load_profile(default_base_path())
     result = identify(flight, mass_kg=mass_kg, axes=axes, inertia_yaw=inertia_yaw,
-                      inertia_tilt=inertia_tilt)
+                      inertia_tilt=inertia_tilt, fallback={"yaw": base.loops.yaw, "tilt": base.loops.tilt})
     chosen = spin if spin is not None else _spin(result)
     if len(chosen) != flight.motors:
         raise IdentifyError(f"--spin gives {len(chosen)} motors; the flight has {flight.motors}")
@@ -144,7 +146,12 @@ def identify_to_profile(log: str | Path, out: str | Path, *, mass_kg: float, nam
     path = Path(out)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text, encoding="utf-8")
-    load_profile(tmp)  # what `companion check` does: a profile it refuses is not written
+    try:
+        load_profile(tmp)  # what `companion check` does: a profile it refuses is not written
+    except ProfileError as exc:
+        tmp.unlink()
+        raise IdentifyError(f"the identified profile is not one `companion check` accepts: "
+                            f"{exc.key}: {exc.reason}") from None
     tmp.replace(path)
     return result
 

@@ -28,6 +28,7 @@ from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, assert_never
 
+from pymavlink.dialects.v20 import ardupilotmega
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.errors import LinkError, ParamsIncomplete, TransportClosed
@@ -62,6 +63,7 @@ from companion.messages import (
     MSG_ID_PARAM_REQUEST_READ,
     MSG_ID_PARAM_SET,
     MSG_ID_PARAM_VALUE,
+    MSG_ID_PID_TUNING,
     MSG_ID_POSITION_TARGET_LOCAL_NED,
     MSG_ID_SERVO_OUTPUT_RAW,
     MSG_ID_SET_POSITION_TARGET_LOCAL_NED,
@@ -79,6 +81,7 @@ from companion.messages import (
     ParamRequestRead,
     ParamSet,
     ParamValue,
+    PidTuning,
     PositionTargetLocalNed,
     Received,
     ServoOutputRaw,
@@ -272,6 +275,10 @@ def _to_pymavlink(message: Message) -> Any:
             return mavlink2.MAVLink_param_set_message(
                 message.target_system, message.target_component, _param_id(message.param_id),
                 message.param_value, message.param_type)
+        case PidTuning():
+            return ardupilotmega.MAVLink_pid_tuning_message(
+                message.axis, message.desired, message.achieved, message.ff, message.p,
+                message.i, message.d, 0.0, 0.0)
         case _:
             assert_never(message)
 
@@ -480,10 +487,10 @@ def load_signing_key(path: str) -> bytes:
     return hashlib.sha256(text).digest()
 
 
-def _fast(msg_id: int, names: Sequence[str], make: Any) -> tuple[Any, bytes, Any]:
+def _fast(msg_id: int, names: Sequence[str], make: Any, dialect: Any = mavlink2) -> tuple[Any, bytes, Any]:
     """(struct, CRC extra as one byte, tuple → message) for one message, from pymavlink's own tables: its
     struct (wire order, zero-padded extensions) and the wire index of each named field."""
-    cls = mavlink2.mavlink_map[msg_id]
+    cls = dialect.mavlink_map[msg_id]
     assert sum(cls.lengths) == len(cls.lengths), f"message {msg_id} has arrays"
     pick = operator.itemgetter(*(cls.orders[cls.fieldnames.index(n)] for n in names))
     return cls.unpacker, bytes((cls.crc_extra,)), lambda t: make(pick(t))
@@ -517,6 +524,10 @@ _FAST: dict[int, tuple[Any, bytes, Any]] = {
     MSG_ID_PARAM_VALUE: _fast(MSG_ID_PARAM_VALUE, (
         "param_id", "param_value", "param_type", "param_count", "param_index"),
         lambda v: ParamValue(_param_name(v[0]), v[1], v[2], v[3], v[4])),
+    # ArduPilot's dialect, decoded here only (not by the common dialect's MAVLink.decode, so a
+    # signed PID_TUNING counts as unknown): what `companion identify` reads the controllers' output from
+    MSG_ID_PID_TUNING: _fast(MSG_ID_PID_TUNING, ("axis", "desired", "achieved", "FF", "P", "I", "D"),
+                             lambda v: PidTuning(*v), ardupilotmega),
 }
 """The telemetry stream messages (and COMMAND_ACK, and PARAM_VALUE: a parameter list comes
 as a burst of a thousand or more), decoded without pymavlink's message objects:

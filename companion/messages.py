@@ -25,6 +25,7 @@ MSG_ID_PARAM_REQUEST_READ = 20
 MSG_ID_PARAM_REQUEST_LIST = 21
 MSG_ID_PARAM_VALUE = 22
 MSG_ID_PARAM_SET = 23
+MSG_ID_PID_TUNING = 194  # ArduPilot's dialect (ardupilotmega.xml)
 
 # MAV_RESULT (COMMAND_ACK.result)
 MAV_RESULT_ACCEPTED = 0
@@ -248,6 +249,28 @@ class ParamSet:
     param_type: int
 
 
+# PID_TUNING.axis (ArduPilot's PID_TUNING_AXIS)
+PID_TUNING_ROLL = 1
+PID_TUNING_PITCH = 2
+PID_TUNING_YAW = 3
+PID_TUNING_ACCZ = 4
+
+
+@dataclass(frozen=True, slots=True)
+class PidTuning:
+    """PID_TUNING (194, ArduPilot's dialect): one controller's terms as it ran, sent while
+    GCS_PID_MASK has the axis' bit. The output is ``ff + p + i + d`` (the rate controllers'
+    in the mixer's units; ACCZ's in throttle × 1000)."""
+
+    axis: int
+    desired: float
+    achieved: float
+    ff: float
+    p: float
+    i: float
+    d: float
+
+
 Telemetry = (
     Heartbeat
     | Attitude
@@ -259,7 +282,7 @@ Telemetry = (
 """The messages an autopilot streams."""
 
 Message = (Telemetry | CommandLong | CommandAck | StatusText | SetPositionTargetLocalNed | ParamValue
-           | ParamRequestList | ParamRequestRead | ParamSet)
+           | ParamRequestList | ParamRequestRead | ParamSet | PidTuning)
 
 
 @dataclass(frozen=True, slots=True)

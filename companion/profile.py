@@ -183,6 +183,14 @@ class Profile:
 # Loading
 
 
+def default_base_path() -> str:
+    """The shipped base profile: ./airframes/qdrone-base.yaml, else the one beside the package."""
+    local = Path("airframes/qdrone-base.yaml")
+    if local.exists():
+        return str(local)
+    return str(Path(__file__).resolve().parent.parent / "airframes" / "qdrone-base.yaml")
+
+
 def load_profile(path: str | Path) -> Profile:
     """Read and validate one airframe profile; raise :class:`ProfileError` on any fault."""
     p = Path(path)

@@ -130,7 +130,16 @@ def controller_ratio(air: Loop, base: Loop) -> TransferFunction:
                                 den=np.array([air.K_d, air.K_c]) / air.K_d)
     (bn, bd), (an, ad) = base.controller_polys(), air.controller_polys()
     num, den = _leak(*cancel_s(*tf_mul((bn, bd), (ad, an))))
+    # the paper's PD has an unfiltered derivative, an autopilot's cascade filters its output:
+    # their ratio rises without bound; roll it off where the PD's derivative would be filtered
+    for _ in range(len(np.trim_zeros(num, "f")) - len(den)):
+        den = np.asarray(np.polymul(den, [1.0 / (2.0 * np.pi * ROLL_OFF_HZ), 1.0]), dtype=np.float64)
     return TransferFunction(num=num / den[0], den=den / den[0])
+
+
+ROLL_OFF_HZ = 50.0
+"""Where a controller ratio that would be improper (a PD base over a filtered cascade) is rolled
+off, one pole per excess power of s: a derivative filter the paper's PD leaves out."""
 
 
 LEAK_RAD_S = 0.2

@@ -159,3 +159,24 @@ def test_the_simulator_refuses_a_cascade_profile_with_a_clear_error() -> None:
     casc = replace(BASE, loops=replace(BASE.loops, altitude=_loop(ARDU_Z, 1.0)))
     with pytest.raises(ValueError, match="PD loops"):
         simulate(casc, "sdp", 0, duration_s=8.0)
+
+
+def test_a_pd_base_over_a_filtered_cascade_controller_ratio_is_rolled_off_not_improper() -> None:
+    from companion.tid import ROLL_OFF_HZ
+
+    yaw = Cascade(outer_p=4.5, rate=Pid(P=0.3, I=0.02, error_hz=2.5, d_hz=20.0, target_hz=20.0),
+                  rate_feedback_hz=20.0)
+    air = Loop(K_c=math.nan, K_d=math.nan, K_eq=13.0, T_p=0.012, T_1=0.5, tau=0.001, inertia=0.09,
+               assumed=True, controller=yaw)
+    base = BASE.loops.yaw
+    h = controller_ratio(air, base)
+    assert len(h.num) <= len(h.den) and all(p.real < 0 for p in h.poles())
+    # where both filters are far above: C_b / C_a as written, within the roll-off's few percent
+    s = 0.5j
+    want = (base.K_c + base.K_d * s) / _c(yaw, s)
+    assert complex(h(s)) == pytest.approx(want, rel=0.02)
+    # bounded above the roll-off: it levels off at its high-frequency gain
+    assert math.isfinite(h.hf_gain) and h.hf_gain > 0.0
+    assert abs(complex(h(2j * np.pi * 40 * ROLL_OFF_HZ))) == pytest.approx(h.hf_gain, rel=0.05)
+    casc = replace(BASE, loops=replace(BASE.loops, yaw=air))
+    TidTransform(casc, BASE)  # every feature realisable, yaw_out included

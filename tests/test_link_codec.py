@@ -36,6 +36,7 @@ from companion.messages import (
     ParamRequestRead,
     ParamSet,
     ParamValue,
+    PidTuning,
     PositionTargetLocalNed,
     Received,
     ServoOutputRaw,
@@ -558,3 +559,19 @@ def test_the_fake_answers_param_set_with_the_new_value_outside_the_list() -> Non
 
     echo, stored = asyncio.run(main())
     assert (echo.param_id, echo.param_index, stored) == ("PWM_MAIN_MIN1", 65535, 1075.0)
+
+
+def test_pid_tuning_from_ardupilots_dialect_is_decoded_as_pymavlink_packs_it() -> None:
+    # PID_TUNING (194) is ArduPilot's, not common's: decoded on the fast path from
+    # ardupilotmega's own struct and CRC extra; its 2 extension fields are dropped
+    from pymavlink.dialects.v20 import ardupilotmega
+
+    mav = ardupilotmega.MAVLink(None, srcSystem=1, srcComponent=1)
+    frame = ardupilotmega.MAVLink_pid_tuning_message(3, 0.5, 0.25, 0.125, -0.0625, 0.03125, 2.0,
+                                                     7.0, 1.0).pack(mav)
+    [rx] = link.Parser().feed(frame)
+    assert rx.message == PidTuning(3, 0.5, 0.25, 0.125, -0.0625, 0.03125, 2.0)
+    assert link.Parser().feed(link.encode(rx.message, system_id=1, component_id=1, seq=0))[0] == rx
+    broken = bytearray(frame)
+    broken[12] ^= 0xFF  # a payload byte: the CRC no longer holds
+    assert link.Parser().feed(bytes(broken)) == []
