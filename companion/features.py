@@ -45,6 +45,7 @@ class References:
     yaw: float = math.nan
     yaw_out: float = math.nan
     acc_norm: float = math.nan  # mean ‖a‖ at hover: the airframe's noise and vibration floor
+    e_z_acc: float = math.nan  # mean vertical acceleration at hover: the accelerometer's bias
 
 
 def yaw_output(batch: AlignedBatch, motors: Motors) -> Array:
@@ -129,6 +130,7 @@ class HoverLatch:
         self._yaw: deque[float] = deque(maxlen=self.window)
         self._out: deque[float] = deque(maxlen=self.window)
         self._acc: deque[float] = deque(maxlen=self.window)
+        self._acc_d: deque[float] = deque(maxlen=self.window)
         self.refs = References()
         self.declared_at_us: float | None = None
 
@@ -143,6 +145,7 @@ class HoverLatch:
         self._yaw.clear()
         self._out.clear()
         self._acc.clear()
+        self._acc_d.clear()
 
     @property
     def hovering(self) -> bool:
@@ -154,7 +157,7 @@ class HoverLatch:
             return None
         f = batch.fields
         speed = np.sqrt(f["vx"] ** 2 + f["vy"] ** 2 + f["vz"] ** 2)
-        _, acc, eta = vertical_features(f["xacc"], f["yacc"], f["zacc"], f["roll"], f["pitch"])
+        acc_d, acc, eta = vertical_features(f["xacc"], f["yacc"], f["zacc"], f["roll"], f["pitch"])
         ok = (speed <= self.safety.max_speed_m_s) & (eta <= math.radians(self.safety.max_tilt_deg))
         yaw_out = yaw_output(batch, self.motors)
         for i in range(len(batch)):
@@ -165,6 +168,7 @@ class HoverLatch:
             self._yaw.append(float(f["yaw"][i]))
             self._out.append(float(yaw_out[i]))
             self._acc.append(float(acc[i]))
+            self._acc_d.append(float(acc_d[i]))
             if len(self._z) == self.window:
                 yaws = np.unwrap(np.asarray(self._yaw))
                 out = np.asarray(self._out)
@@ -176,6 +180,7 @@ class HoverLatch:
                     yaw_out=float(np.mean(out[np.isfinite(out)]))
                     if np.count_nonzero(np.isfinite(out)) >= len(out) // 2 else math.nan,
                     acc_norm=float(np.mean(self._acc)),
+                    e_z_acc=float(np.mean(self._acc_d)),
                 )
                 self.declared_at_us = float(batch.time_us[i])
                 return i

@@ -152,28 +152,31 @@ def to_tid(transform: TidTransform, phys: Mapping[str, Array], refs: features.Re
     """
     tid: dict[str, Array] = {}
     for name in FEATURES if names is None else names:
-        spec = FEATURES[name]
-        # the deviation from the hover mean (NaN, so no TID value, until hover is latched)
-        base = getattr(refs, name) if spec.hover_baseline else 0.0
+        baseline = transform.uses_hover_baseline(name)
+        vertical = transform.is_vertical(name)
+        # the deviation from the hover mean (NaN, so no TID value, until hover is latched); a
+        # norm's vertical component about its own hover mean in the vertical realisation
+        base = (getattr(refs, FEATURES[name].vertical if vertical else name) if baseline else 0.0)
         if transform.filters[name].identity:
             # no filter state: the value where every input is finite, the same as below
             cols = [phys[k] for k in transform.inputs(name)]
             ok = np.isfinite(cols[0])
             for c in cols[1:]:
                 ok &= np.isfinite(c)
-            x0 = (cols[0] - base) + base if spec.hover_baseline else cols[0]
+            x0 = (cols[0] - base) + base if baseline else cols[0]
             tid[name] = np.where(ok, x0, np.nan)
             if len(ok):
                 armed[name] = bool(ok[-1])
             continue
         x = np.column_stack([phys[k] for k in transform.inputs(name)])  # a new array
-        if spec.hover_baseline:
-            x[:, 0] -= base
+        if baseline:
+            x[:, 1 if vertical else 0] -= base
+        mean, back = (base, 0.0) if vertical else (0.0, base)
         if x.shape[0] and np.isfinite(x).all():  # one finite run, the usual case: no boundaries
             if not armed.get(name, False):
-                transform.restart(name, [float(x[0, 0])])
+                transform.restart(name, list(x[0]))
             armed[name] = True
-            tid[name] = transform.run(name, x) + base
+            tid[name] = transform.run(name, x, mean) + back
             continue
         finite = np.all(np.isfinite(x), axis=1)
         y = np.full(x.shape[0], np.nan)
@@ -181,8 +184,8 @@ def to_tid(transform: TidTransform, phys: Mapping[str, Array], refs: features.Re
         edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
         for a, b in zip(edges[::2], edges[1::2], strict=True):
             if a > 0 or not armed.get(name, False):
-                transform.restart(name, [float(x[a, 0])])
-            y[a:b] = transform.run(name, x[a:b]) + base
+                transform.restart(name, list(x[a]))
+            y[a:b] = transform.run(name, x[a:b], mean) + back
             armed[name] = True
         if x.shape[0] and not finite[-1]:
             armed[name] = False

@@ -57,6 +57,7 @@ from companion.sos import bilinear_zpk, sosfilt_zi, zpk2sos
 Variant = Literal["eq14", "eq15", "eq17", "full", "none"]
 VARIANTS: tuple[Variant, ...] = get_args(Variant)
 LoopName = Literal["altitude", "tilt", "yaw"]
+NormRealisation = Literal["vertical", "deviation"]
 
 Array = NDArray[np.float64]
 
@@ -173,9 +174,14 @@ class FeatureSpec:
     ``inputs`` names the feature followed by its measured derivatives (order 0, 1, 2).
     ``offset`` is the value at rest (specific force z ≈ −g): the deviation is transformed.
     ``hover_baseline``: the feature's value at rest is not known in advance (‖a‖ is a rectified
-    signal whose mean at rest is the airframe's noise and vibration): the pipeline transforms
-    the deviation from the mean latched at hover and adds that mean back, so the transform
-    scales the interaction, not the airframe's noise floor.
+    signal whose mean at rest is the airframe's noise and vibration): in the ``deviation``
+    realisation the pipeline transforms the deviation from the mean latched at hover and adds
+    that mean back, so the transform scales the interaction, not the airframe's noise floor.
+    ``vertical``: the feature is the norm of a vector whose vertical component (this signal,
+    signed) is what the loop maps; in the ``vertical`` realisation (the default,
+    :attr:`TidTransform.norm_realisation`) that component goes through the loop's H and the
+    norm is taken again with the horizontal part as measured: ‖a‖ rectifies a_z, and a filter
+    of |a_z| is not the |·| of a filtered a_z (their zero crossings and lobes differ).
     """
 
     loop: LoopName
@@ -183,12 +189,13 @@ class FeatureSpec:
     offset: float = 0.0
     controller: bool = False  # a controller output: also apply the controller ratio
     hover_baseline: bool = False
+    vertical: str = ""
 
 
 FEATURES: dict[str, FeatureSpec] = {
     # SDP / CDDP (paper Table 3)
     "e_z": FeatureSpec("altitude", ("e_z", "e_z_rate", "e_z_acc")),
-    "acc_norm": FeatureSpec("altitude", ("acc_norm",), hover_baseline=True),
+    "acc_norm": FeatureSpec("altitude", ("acc_norm",), hover_baseline=True, vertical="e_z_acc"),
     "tilt": FeatureSpec("tilt", ("tilt",)),
     # SYT (paper §3.1)
     "roll": FeatureSpec("tilt", ("roll", "roll_rate")),
@@ -419,8 +426,15 @@ class TidTransform:
     variants: Mapping[str, Variant] = field(default_factory=dict)
     pade_order: int = 2
     measured_derivatives: Mapping[str, bool] = field(default_factory=dict)
+    #: how a norm (‖a‖) is mapped: ``vertical`` (its signed vertical component through H, the
+    #: norm taken again) or ``deviation`` (the norm's deviation from its hover mean through H);
+    #: see :class:`FeatureSpec` and docs/tid.md
+    norm_realisation: NormRealisation = "vertical"
 
     def __post_init__(self) -> None:
+        if self.norm_realisation not in get_args(NormRealisation):
+            raise ValueError(f"norm_realisation={self.norm_realisation!r}: expected one of "
+                             f"{get_args(NormRealisation)}")
         measured = dict(DEFAULT_MEASURED_DERIVATIVES)
         for k, m in self.measured_derivatives.items():
             if k not in FEATURES:
@@ -442,8 +456,11 @@ class TidTransform:
         self.filters: dict[str, FeatureFilter] = {}
         for name in FEATURES:
             h = self.ratio(name)
+            if self.is_vertical(name):
+                h = vibration_split(h)
             self.ratios[name] = h
-            self.filters[name] = realise(h, len(self.inputs(name)), self.rate_hz)
+            n = 1 if self.is_vertical(name) else len(self.inputs(name))
+            self.filters[name] = realise(h, n, self.rate_hz)
 
     def ratio(self, feature: str) -> TransferFunction:
         """The continuous transfer function applied to ``feature``, stability checked."""
@@ -467,9 +484,21 @@ class TidTransform:
         return h
 
     def inputs(self, feature: str) -> tuple[str, ...]:
-        """The physical signals the feature's filter takes: itself, then measured derivatives."""
+        """The physical signals the feature's transform takes: itself, then measured
+        derivatives, or (a norm in the vertical realisation) its signed vertical component."""
         spec = FEATURES[feature]
+        if self.is_vertical(feature):
+            return (spec.inputs[0], spec.vertical)
         return spec.inputs if self.measured_derivatives[feature] else spec.inputs[:1]
+
+    def is_vertical(self, feature: str) -> bool:
+        """Whether ``feature`` is a norm mapped through its vertical component."""
+        return bool(FEATURES[feature].vertical) and self.norm_realisation == "vertical"
+
+    def uses_hover_baseline(self, feature: str) -> bool:
+        """Whether the pipeline transforms ``feature`` about its latched hover mean (in the
+        vertical realisation, its vertical component about that component's mean)."""
+        return FEATURES[feature].hover_baseline
 
     @property
     def is_identity(self) -> bool:
@@ -488,10 +517,16 @@ class TidTransform:
         if x0 is None:
             f.reset()
             return
+        if self.is_vertical(feature):  # the filter takes the vertical component, x0[1]
+            f.reset([float(x0[1]) if len(x0) > 1 else 0.0])
+            return
         f.reset([x0[0] - FEATURES[feature].offset, *([0.0] * (f.n_inputs - 1))])
 
-    def step(self, feature: str, x: Sequence[float]) -> float:
-        """Transform one sample of one feature; ``x`` is the feature then its derivatives.
+    def step(self, feature: str, x: Sequence[float], vertical_mean: float = 0.0) -> float:
+        """Transform one sample of one feature; ``x`` is the feature then its derivatives (a
+        norm in the vertical realisation: the norm, then its vertical component's deviation
+        from ``vertical_mean``, its hover mean, which passes unscaled: a sensor's bias is no
+        force).
 
         A non-finite input returns NaN and restarts the filter, which then starts again at the
         steady state of the next finite sample: one bad sample never poisons what follows.
@@ -505,21 +540,47 @@ class TidTransform:
             self.restart(feature, x)
         if f.identity:
             return float(x[0])
+        if self.is_vertical(feature):
+            v = x[1] + vertical_mean
+            mapped = f.step([x[1]]) + vertical_mean
+            return math.sqrt(max(x[0] * x[0] - v * v, 0.0) + mapped * mapped)
         if spec.offset:
             x = [x[0] - spec.offset, *x[1:]]
         return f.step(x) + spec.offset
 
-    def run(self, feature: str, x: Array) -> Array:
-        """Array form of :meth:`step`: ``x`` has shape (n, 1 + measured derivatives)."""
+    def run(self, feature: str, x: Array, vertical_mean: float = 0.0) -> Array:
+        """Array form of :meth:`step`: ``x`` has shape (n, inputs)."""
         spec = FEATURES[feature]
         f = self.filters[feature]
         x = np.asarray(x, dtype=np.float64)
         if f.identity:
             return np.array(x[:, 0], dtype=np.float64)
+        if self.is_vertical(feature):
+            v = x[:, 1] + vertical_mean
+            mapped = f.run(x[:, 1:2]) + vertical_mean
+            return np.asarray(np.sqrt(np.maximum(x[:, 0] ** 2 - v * v, 0.0) + mapped * mapped),
+                              dtype=np.float64)
         if spec.offset:
             x = x.copy()
             x[:, 0] -= spec.offset
         return f.run(x) + spec.offset
+
+
+VIBRATION_HZ = 20.0
+"""Above this a norm's vertical component is left as measured (vertical realisation): a pull,
+a knock and a twist live below it, an airframe's vibration (motors, propellers) above, and
+vibration is no response to a force, so no loop ratio should scale it."""
+
+
+def vibration_split(h: TransferFunction, hz: float = VIBRATION_HZ) -> TransferFunction:
+    """G = H L + (1 − L), L = ω / (s + ω): H below ``hz``, the identity above; G(0) = H(0),
+    G(∞) = 1, and H = 1 gives G = 1 exactly."""
+    w = 2.0 * np.pi * hz
+    num = np.polyadd(np.polymul(h.num, [w]), np.polymul(h.den, [1.0, 0.0]))
+    den = np.polymul(h.den, [1.0, w])
+    scale = den[0]
+    return TransferFunction(num=np.asarray(num / scale, dtype=np.float64),
+                            den=np.asarray(den / scale, dtype=np.float64))
 
 
 def _poly_str(p: Poly, var: str) -> str:

@@ -6,10 +6,12 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from companion.messages import Attitude, Heartbeat, HighresImu, LocalPositionNed, Received
 from companion.pipeline import FeaturePipeline, concat
 from companion.profile import load_profile
+from companion.tid import TidTransform
 
 BASE = load_profile(Path(__file__).resolve().parent.parent / "airframes" / "qdrone-base.yaml")
 
@@ -70,7 +72,11 @@ def test_yaw_out_reference_stays_unknown_without_servo_outputs() -> None:
     assert p.hover.hovering and math.isnan(p.hover.refs.yaw_out)
 
 
-def test_acc_norm_noise_floor_is_not_scaled_by_the_transform() -> None:
+@pytest.mark.parametrize(("realisation", "within"), [("deviation", 0.15), ("vertical", 0.5)])
+def test_acc_norm_noise_floor_is_not_scaled_by_the_transform(realisation: str, within: float) -> None:
+    # the deviation realisation keeps the hover mean of ‖a‖ exactly; the vertical one leaves the
+    # vertical component above VIBRATION_HZ as measured and maps the band below it: this white
+    # noise has a sixth of its power there, so its floor moves a third, never by the DC gain
     hexa = load_profile(Path(__file__).resolve().parent.parent / "airframes" / "f550-hexa.yaml")
     rng = np.random.default_rng(0)
     recs = [Received(1, 1, Heartbeat(2, 3, 129, 0, 4))]
@@ -81,8 +87,33 @@ def test_acc_norm_noise_floor_is_not_scaled_by_the_transform() -> None:
                            0.0, 0.0, 0.0)
         recs.append(Received(1, 1, m))
     p = FeaturePipeline(hexa, BASE)
+    p.transform = TidTransform(hexa, BASE, norm_realisation=realisation)  # type: ignore[arg-type]
     fb = concat(p.run(recs))
     ok = np.isfinite(fb.tid["acc_norm"])
     assert ok.sum() > 2000 and p.transform.ratios["acc_norm"].dc_gain > 2.5
     floor, tid_floor = np.median(fb.physical["acc_norm"][ok]), np.median(fb.tid["acc_norm"][ok])
-    assert floor > 0.3 and abs(tid_floor - floor) < 0.15 * floor  # not 2.7 × the floor
+    assert floor > 0.3 and abs(tid_floor - floor) < within * floor  # not 2.7 × the floor
+
+
+def test_a_vertical_pulls_acc_norm_maps_as_the_error_it_comes_from() -> None:
+    """Purely vertical motion: ‖a‖ = |ë|. The TID is linear, so the mapped ‖a‖ must be the
+    magnitude of the mapped error's second derivative (in the band below VIBRATION_HZ); the
+    deviation realisation, which filters the rectified |ë|, is not."""
+    hexa = load_profile(Path(__file__).resolve().parent.parent / "airframes" / "f550-hexa.yaml")
+    fs = 1000.0
+    t = np.arange(0.0, 6.0, 1.0 / fs)
+    e = 0.1 * np.exp(-(((t - 2.5) / 0.4) ** 2))  # a pull of ~1 s
+    acc = np.gradient(np.gradient(e, 1.0 / fs), 1.0 / fs)
+    errors = {}
+    for realisation in ("vertical", "deviation"):
+        tr = TidTransform(hexa, BASE, norm_realisation=realisation)  # type: ignore[arg-type]
+        tr.restart("e_z", [0.0])
+        want = np.abs(np.gradient(np.gradient(tr.run("e_z", e[:, None]), 1.0 / fs), 1.0 / fs))
+        tr.restart("acc_norm", [0.0, 0.0])
+        vertical = tr.is_vertical("acc_norm")
+        cols = np.column_stack([np.abs(acc), acc]) if vertical else np.abs(acc)[:, None]
+        got = tr.run("acc_norm", cols)
+        inside = (t > 1.0) & (t < 4.5)
+        rms = np.sqrt(np.mean((got - want)[inside] ** 2)) / np.sqrt(np.mean(want[inside] ** 2))
+        errors[realisation] = float(rms)
+    assert errors["vertical"] < 0.05 and errors["vertical"] < errors["deviation"] / 2, errors

@@ -79,7 +79,7 @@ def test_a_non_finite_input_shows_in_the_output_and_never_silently_vanishes(
 # --------------------------------------------------------------------------------------------
 # Features and frames: a NaN in is a NaN out, exactly where the output depends on it
 
-REFS = References(z_ned=-1.5, yaw=0.3, yaw_out=0.02, acc_norm=0.2)
+REFS = References(z_ned=-1.5, yaw=0.3, yaw_out=0.02, acc_norm=0.2, e_z_acc=0.05)
 SERVOS = tuple(f"servo{i + 1}" for i in range(len(HEXA.motors.spin)))
 # the aligned fields each feature is computed from (the target's are optional: NaN there means
 # "no target" and the hover reference is used, by design)

@@ -32,9 +32,14 @@ def test_base_into_itself_is_the_identity(variant: str) -> None:
         if spec.offset:
             x[:, 0] += spec.offset
         assert np.max(np.abs(t.run(name, x) - x[:, 0])) < 1e-9
-        # the filter itself, not only the identity shortcut: N = D discretises to y = x
-        y = t.filters[name].run(x - np.array([spec.offset] + [0.0] * (x.shape[1] - 1)))
-        assert np.max(np.abs(y - (x[:, 0] - spec.offset))) < 1e-9
+        # the filter itself, not only the identity shortcut: N = D discretises to y = x (a norm
+        # in the vertical realisation filters its vertical component, the second input)
+        if t.is_vertical(name):
+            y, want = t.filters[name].run(x[:, 1:2]), x[:, 1]
+        else:
+            y = t.filters[name].run(x - np.array([spec.offset] + [0.0] * (x.shape[1] - 1)))
+            want = x[:, 0] - spec.offset
+        assert np.max(np.abs(y - want)) < 1e-9
 
 
 def test_base_into_itself_filter_without_shortcut_is_identity_on_consistent_derivatives() -> None:
@@ -99,7 +104,7 @@ def test_streaming_equals_array_form() -> None:
     t2 = TidTransform(HEXA, BASE, variants=full, measured_derivatives=every)  # type: ignore[arg-type]
     assert not any(f.identity for f in t1.filters.values())
     for name, spec in FEATURES.items():
-        x = _inputs(1500, len(spec.inputs), seed=3)
+        x = _inputs(1500, len(t1.inputs(name)), seed=3)
         if spec.offset:
             x[:, 0] += spec.offset
         arr = t1.run(name, x)
@@ -116,7 +121,7 @@ def test_blocks_of_any_length_equal_the_recursion_and_carry_the_state() -> None:
     for name, spec in FEATURES.items():
         t1 = TidTransform(HEXA, BASE, variants=full, measured_derivatives=every)  # type: ignore[arg-type]
         t2 = TidTransform(HEXA, BASE, variants=full, measured_derivatives=every)  # type: ignore[arg-type]
-        x = _inputs(3000, len(spec.inputs), seed=5)
+        x = _inputs(3000, len(t1.inputs(name)), seed=5)
         if spec.offset:
             x[:, 0] += spec.offset
         t1.restart(name, list(x[0]))

@@ -296,7 +296,8 @@ def real_flight(path: str | Path, base: Profile, decimation: int) -> Recording:
     zero = compute(batch, References(z_ned=0.0, yaw=0.0, yaw_out=0.0, acc_norm=0.0), mot)
     refs = References(z_ned=0.0, yaw=float(np.mean(np.unwrap(yaw[:w]))),
                       yaw_out=float(np.mean(zero["yaw_out"][:w])),
-                      acc_norm=float(np.mean(zero["acc_norm"][:w])))
+                      acc_norm=float(np.mean(zero["acc_norm"][:w])),
+                      e_z_acc=float(np.mean(zero["e_z_acc"][:w])))
     phys = compute(batch, refs, mot)
     tid = to_tid(TidTransform(base, base, 1000.0), phys, refs, {})
     steps_t, steps_x = _steps_of(time_us, tid, decimation)
