@@ -42,15 +42,21 @@ from companion.errors import ExcitationRefused, LinkLost
 from companion.link import Link, LinkConfig, StreamRequest
 from companion.messages import (
     MAV_CMD_DO_SET_MODE,
+    MAV_CMD_SET_MESSAGE_INTERVAL,
+    MAV_PARAM_TYPE_REAL32,
     MSG_ID_ATTITUDE,
     MSG_ID_HIGHRES_IMU,
     MSG_ID_LOCAL_POSITION_NED,
+    MSG_ID_PID_TUNING,
     MSG_ID_POSITION_TARGET_LOCAL_NED,
     MSG_ID_SERVO_OUTPUT_RAW,
     Attitude,
     Heartbeat,
     HighresImu,
     LocalPositionNed,
+    ParamRequestRead,
+    ParamSet,
+    ParamValue,
     PositionTargetLocalNed,
     Received,
     ServoOutputRaw,
@@ -108,6 +114,10 @@ RESTORE_TARGETS = 3
 _CONNECT_S = 10.0
 _TELEMETRY_S = 5.0
 _MODE_S = 3.0
+_PARAM_S = 2.0
+PID_TUNING_MASK = 1 | 4 | 8
+"""ArduPilot's GCS_PID_MASK bits set for the flight: roll, yaw, vertical acceleration."""
+PID_TUNING_HZ = 100.0
 _RECORD_EVERY_S = 0.05
 _SYNC_EVERY_S = 1.0
 _TICK_S = 0.05
@@ -264,6 +274,7 @@ class _Flight:
         self.abort: str | None = None
         self.counting = False
         self.counts: dict[int, int] = {}
+        self.param_echo: dict[str, float] = {}
 
     # the listener: runs in the link's read callback, must not block ----------------------------
 
@@ -278,6 +289,8 @@ class _Flight:
             elif isinstance(m, Heartbeat):
                 self.heartbeat = m
                 self._check_heartbeat(m)
+            elif isinstance(m, ParamValue):
+                self.param_echo[m.param_id] = m.param_value
             if self.counting:
                 msg_id = _TYPES.get(type(m))
                 if msg_id is not None:
@@ -340,6 +353,7 @@ class _Flight:
         hover = (pos.x, pos.y, pos.z, att.yaw)
         self.say(f"hover point x {pos.x:.2f} y {pos.y:.2f} z {pos.z:.2f} m, yaw "
                  f"{math.degrees(att.yaw):.1f} deg, in {original}")
+        pid_mask = await self._pid_tuning_on(params) if flavour == "ardupilot" else None
         keepalive = asyncio.create_task(self._keepalive(), name="excite keepalive")
         try:
             if flavour == "px4":
@@ -360,6 +374,8 @@ class _Flight:
             keepalive.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await keepalive
+            if flavour == "ardupilot":
+                await self._after(pid_mask)
         span = max(ended - started, 1) / 1000.0
         rates = {_STREAM_NAMES[i]: round(n / span, 1) for i, n in sorted(self.counts.items())}
         return ExcitationReport(out, self.axes, started, ended, segments, self.abort, len(params),
@@ -473,6 +489,48 @@ class _Flight:
                 self.say(f"could not switch back to {original}: the vehicle holds the hover point in {fly_in}"
                          + (" until PX4's offboard-loss failsafe" if self.flavour == "px4" else ""))
         self.streaming = None
+
+    async def _set_param(self, name: str, value: float) -> bool:
+        """PARAM_SET, resent until the autopilot's PARAM_VALUE echoes the value (3 tries)."""
+        assert self.link.target is not None
+        self.param_echo.pop(name, None)
+        for _ in range(3):
+            await self.link.send(ParamSet(self.link.target[0], self.link.target[1], name, float(value),
+                                          MAV_PARAM_TYPE_REAL32))
+            with contextlib.suppress(TimeoutError):
+                await self._wait_for(lambda: abs(self.param_echo.get(name, math.nan) - value) < 1e-6,
+                                     _PARAM_S, TimeoutError())
+                return True
+        self.say(f"{name} = {value:g} was not echoed by the autopilot")
+        return False
+
+    async def _pid_tuning_on(self, params: dict[str, float]) -> float | None:
+        """ArduPilot: have it send PID_TUNING for roll, yaw and the vertical acceleration
+        (GCS_PID_MASK bits 1, 4, 8) at 100 Hz for the flight: the controllers' own output, which
+        the identifier reads (their gains are parameters, their output is not otherwise sent).
+        The mask as it was, to put back; None where it could not be set."""
+        old = params.get("GCS_PID_MASK")
+        if old is None:
+            return None
+        want = float(int(old) | PID_TUNING_MASK)
+        if want != old and not await self._set_param("GCS_PID_MASK", want):
+            return None
+        out = await self.link.command(MAV_CMD_SET_MESSAGE_INTERVAL, (MSG_ID_PID_TUNING, 1e6 / PID_TUNING_HZ))
+        self.say(f"PID_TUNING at {PID_TUNING_HZ:g} Hz ({'asked' if out.ok else out.result.value})")
+        return old
+
+    async def _after(self, pid_mask: float | None) -> None:
+        """ArduPilot, at the end: the hover throttle as learned during the flight (a parameter
+        the autopilot updates, read again into the log), and GCS_PID_MASK as it was."""
+        assert self.link.target is not None
+        if self.abort is None:  # an aborted flight identifies nothing: no reason to linger
+            self.param_echo.pop("MOT_THST_HOVER", None)
+            await self.link.send(ParamRequestRead(self.link.target[0], self.link.target[1],
+                                                  "MOT_THST_HOVER", -1))
+            with contextlib.suppress(TimeoutError):
+                await self._wait_for(lambda: "MOT_THST_HOVER" in self.param_echo, _PARAM_S, TimeoutError())
+        if pid_mask is not None and pid_mask != float(int(pid_mask) | PID_TUNING_MASK):
+            await self._set_param("GCS_PID_MASK", pid_mask)
 
     async def _set_mode(self, name: str) -> bool:
         out = await self.link.command(MAV_CMD_DO_SET_MODE, set_mode_params(self.flavour, name))

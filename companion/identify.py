@@ -698,17 +698,27 @@ def _mixer_gains(flight: Flight, name: str, dev: Array) -> Array | None:
     """Each motor's PWM (about the motors' mean) per unit of the controller's output, from
     ArduPilot's PID_TUNING where the log has it for this axis (yaw 3, roll 1), by least squares
     over the airborne time; None without it, or where it does not explain the motors (R² < 0.9)."""
-    u = flight.pid_out.get(3 if name == "yaw" else 1)
-    if u is None:
+    raw = flight.pid_out.get(3 if name == "yaw" else 1)
+    if raw is None:
         return None
-    ok = np.isfinite(u) & flight.airborne
-    if ok.sum() < RATE_HZ * 10 or float(np.std(u[ok])) == 0.0:
-        return None
-    x = np.column_stack([u[ok], np.ones(int(ok.sum()))])
-    theta = np.linalg.lstsq(x, dev[ok], rcond=None)[0]
-    gains = np.asarray(theta[0], dtype=np.float64)
-    recon = dev[ok] @ gains / float(gains @ gains)
-    return gains if r2(u[ok], recon) >= MIN_R2 else None
+    best: tuple[float, Array] | None = None
+    # PID_TUNING has no timestamp and its arrival lags by tens of ms: the motors' PWM comes
+    # from the same loop iteration, so the shift that explains them best is the alignment
+    for shift in range(-int(0.1 * RATE_HZ), int(0.1 * RATE_HZ) + 1):
+        u = np.roll(raw, shift)
+        ok = np.isfinite(u) & flight.airborne
+        if shift > 0:
+            ok[:shift] = False
+        elif shift < 0:
+            ok[shift:] = False
+        if ok.sum() < RATE_HZ * 10 or float(np.std(u[ok])) == 0.0:
+            continue
+        x = np.column_stack([u[ok], np.ones(int(ok.sum()))])
+        gains = np.asarray(np.linalg.lstsq(x, dev[ok], rcond=None)[0][0], dtype=np.float64)
+        fit = r2(u[ok], dev[ok] @ gains / float(gains @ gains))
+        if best is None or fit > best[0]:
+            best = (fit, gains)
+    return best[1] if best is not None and best[0] >= MIN_R2 else None
 
 
 def _spin_pattern(dev: Array, accel: Array, rate: Array, fit: NDArray[np.bool_], T_p: float,

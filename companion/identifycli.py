@@ -98,7 +98,7 @@ def profile_document(result: Identified, *, name: str, log: str, spin: tuple[int
                    "pwm_min": int(params.get("MOT_PWM_MIN", 1000) or 1000),
                    "pwm_max": int(params.get("MOT_PWM_MAX", 2000) or 2000)},
         "identification": {
-            "tool": "companion identify", "log": str(log),
+            "tool": "companion identify", "log": Path(log).name,
             "rates_delivered_hz": {k: _num(v) for k, v in f.rates_hz.items()},
             "pwm_per_unit_throttle": _num(result.pwm_per_throttle),
             "assumed": assumed,

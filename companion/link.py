@@ -347,6 +347,8 @@ def _from_pymavlink(msg: Any) -> Message | None:
         return SetPositionTargetLocalNed(msg.time_boot_ms, msg.target_system, msg.target_component,
                                          msg.coordinate_frame, msg.type_mask, msg.x, msg.y, msg.z,
                                          msg.vx, msg.vy, msg.vz, msg.yaw)
+    if msg_id == MSG_ID_PID_TUNING:
+        return PidTuning(msg.axis, msg.desired, msg.achieved, msg.FF, msg.P, msg.I, msg.D)
     if msg_id == MSG_ID_PARAM_VALUE:
         return ParamValue(_param_name(msg.param_id), msg.param_value, msg.param_type, msg.param_count,
                           msg.param_index)
@@ -536,6 +538,15 @@ of a truncated MAVLink 2 payload (``test_fast_decode_equals_pymavlink``)."""
 _CRC = mavlink2.mcrf4xx
 
 
+def _frame_msg_id(frame: bytes | bytearray) -> int | None:
+    """The message id in a frame's header (None when the frame is too short for one)."""
+    if frame[0] == MAGIC_V2 and len(frame) >= _HEADER_V2:
+        return frame[7] | frame[8] << 8 | frame[9] << 16
+    if frame[0] == MAGIC_V1 and len(frame) >= _HEADER_V1:
+        return frame[5]
+    return None
+
+
 class FrameDecoder:
     """Decodes one complete frame (exactly :func:`frame_length` bytes) into a message.
 
@@ -547,6 +558,8 @@ class FrameDecoder:
         self._mav = mavlink2.MAVLink(file=None)
         if signing_key is not None:
             _setup_signing(self._mav, signing_key)
+        # ArduPilot's dialect, for its unsigned PID_TUNING only (the fast path's twin)
+        self._apm = ardupilotmega.MAVLink(file=None)
         # the fast path checks no signature: with a key, every frame goes through pymavlink
         self._fast = fast and signing_key is None and _CRC is not None
 
@@ -564,9 +577,13 @@ class FrameDecoder:
                 and len(frame) >= _HEADER_V2 + _CHECKSUM + _SIGNATURE:
             stream = (frame[-13], frame[5], frame[6])  # (link id, system, component)
             before = signing.stream_timestamps.get(stream)
+        mav = self._mav
+        if stream is None and _frame_msg_id(frame) == MSG_ID_PID_TUNING \
+                and not (frame[0] == MAGIC_V2 and frame[2] & _IFLAG_SIGNED):
+            mav = self._apm
         try:
-            msg = self._mav.decode(bytearray(frame))
-        except mavlink2.MAVError as exc:
+            msg = mav.decode(bytearray(frame))
+        except (mavlink2.MAVError, ardupilotmega.MAVError) as exc:
             if stream is not None:
                 # pymavlink moves the stream's timestamp before it checks the signature: a forged
                 # frame with a future timestamp would then lock the real sender out. Undo it.

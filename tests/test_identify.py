@@ -28,6 +28,7 @@ from companion.messages import (
     HighresImu,
     LocalPositionNed,
     ParamValue,
+    PidTuning,
     ServoOutputRaw,
 )
 from companion.profile import Loop, load_profile
@@ -107,13 +108,27 @@ def test_predicted_error_response_settles_where_the_loop_says() -> None:
     assert ec.max() > 0.05 and abs(ec[-1]) < 1e-3 * ec.max()  # the integrator takes it back to 0
 
 
+YAW_SPIN = np.array([1.0, -1.0, 1.0, -1.0])  # not ArduPilot's quad table: it must be measured
+YAW_K_EQ = 6.0  # rad/s² per unit of the yaw controller's output
+
+
 def _write_flight(path: Path, *, params: dict[str, float] | None, motors_move: bool = True,
-                  servo: bool = True, seconds: float = 60.0) -> None:
+                  servo: bool = True, seconds: float = 60.0, yaw_pid_lag_s: float | None = None) -> None:
     """A hover at 5 m whose four motors drive a known plant (K 0.0338 m/s² per µs of the mean
-    PWM, T_p 12 ms, τ 8 ms, T_1 4 s), streams at ArduPilot's rates."""
+    PWM, T_p 12 ms, τ 8 ms, T_1 4 s), streams at ArduPilot's rates. With ``yaw_pid_lag_s``, a
+    yaw controller's output u moves the motors by ±391 µs per unit (:data:`YAW_SPIN`) and the
+    yaw by ψ̈ = K_eq L(u) − ψ̇/0.5 (T_p 10 ms, τ 5 ms), and PID_TUNING reports u, logged that
+    late (it carries no timestamp)."""
     n = int(seconds * RATE)
     t = np.arange(n) / RATE + 10.0
     u = 1590.0 + (_excitation(n, 3, 15.0) if motors_move else np.zeros(n))
+    u_yaw = _excitation(n, 8, 0.05) if yaw_pid_lag_s is not None else np.zeros(n)
+    drive_yaw = YAW_K_EQ * lag(u_yaw, 0.010, 0.005)
+    rate = np.zeros(n)
+    yaw = np.zeros(n)
+    for i in range(1, n):
+        rate[i] = rate[i - 1] + (drive_yaw[i] - rate[i - 1] / 0.5) / RATE
+        yaw[i] = yaw[i - 1] + rate[i] / RATE
     drive = 0.0338 * (lag(u, 0.012, 0.008) - 1590.0)
     v = np.zeros(n)
     a = np.zeros(n)
@@ -129,16 +144,19 @@ def _write_flight(path: Path, *, params: dict[str, float] | None, motors_move: b
             w.write(1, ParamValue(name, value, 9, len(params or {}), j), system_id=1, component_id=1)
         for i in range(0, n, 2):  # 200 Hz attitude and IMU, 100 Hz position and servo
             ms, us = int(t[i] * 1e3), int(t[i] * 1e6)
-            w.write(us, Attitude(ms, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0), system_id=1, component_id=1)
+            w.write(us, Attitude(ms, 0.0, 0.0, 0.1 + yaw[i], 0.0, 0.0, rate[i]), system_id=1, component_id=1)
+            if yaw_pid_lag_s is not None:
+                late = us + int(yaw_pid_lag_s * 1e6)
+                w.write(late, PidTuning(3, 0.0, 0.0, 0.0, float(u_yaw[i]), 0.0, 0.0), system_id=1,
+                        component_id=1)
             w.write(us, HighresImu(us, 0.0, 0.0, -(a[i] + 9.80665), 0.0, 0.0, 0.0),
                     system_id=1, component_id=1)
             if i % 4 == 0:
                 w.write(us, LocalPositionNed(ms, 0.0, 0.0, -z[i], 0.0, 0.0, -v[i]),
                         system_id=1, component_id=1)
                 if servo:
-                    pwm = round(float(u[i]))
-                    w.write(us, ServoOutputRaw(us, 0, (pwm, pwm, pwm, pwm, 1900)),
-                            system_id=1, component_id=1)
+                    pwm = [round(float(u[i] + 391.0 * sp * u_yaw[i])) for sp in YAW_SPIN]
+                    w.write(us, ServoOutputRaw(us, 0, (*pwm, 1900)), system_id=1, component_id=1)
 
 
 def test_identify_writes_a_profile_that_check_accepts_with_every_source(
@@ -195,3 +213,18 @@ def test_a_poor_fit_is_refused_not_written(tmp_path: Path) -> None:
         identify(flight, mass_kg=2.0, axes=("altitude",))
     with pytest.raises(IdentifyError, match="moved"):
         identify(replace(flight, z_up=np.full_like(flight.z_up, 5.0)), mass_kg=2.0)
+
+
+def test_the_yaw_loop_is_fitted_on_pid_tunings_output_aligned_to_the_motors(tmp_path: Path) -> None:
+    log = tmp_path / "flight.tlog"
+    _write_flight(log, params=ARDU_PARAMS, yaw_pid_lag_s=0.03)
+    flight = load_flight(log)
+    assert 3 in flight.pid_out
+    result = identify(flight, mass_kg=2.5, axes=("altitude", "yaw"))
+    yaw = result.loops["yaw"]
+    assert yaw.fit is not None and yaw.fit.r2_holdout > 0.95, yaw.notes
+    assert "PID_TUNING" in yaw.notes[0]
+    assert yaw.loop.K_eq == pytest.approx(YAW_K_EQ, rel=0.05)  # no mixer assumed
+    assert yaw.loop.T_p + yaw.loop.tau == pytest.approx(0.015, abs=0.003)
+    assert abs(yaw.loop.T_1 - 0.5) < 0.05
+    assert result.spin == tuple(int(v) for v in YAW_SPIN)  # measured, not the frame's table
