@@ -6,7 +6,36 @@ description: what it is          # optional, free text
 autopilot: px4                   # px4 | ardupilot | auto (auto: read it from the HEARTBEAT)
 mass_kg: 1.5                     # measured take-off mass with the payload, on a scale (0.01–1000)
 
-# The identified inner loops. Each loop follows the model of paper section 2:
+# The loops. The way to fill them for a drone on ArduPilot (or PX4): hover it, weigh it, and let
+#   companion identify --connection tcp:127.0.0.1:5762 --out airframes/my-airframe.yaml --mass-kg 1.5
+# fly a small excitation (±10 cm, ±10°), read the controller's gains from the autopilot's
+# parameters and fit the plant from the motors to the motion; or identify from a logged flight
+# with such an excitation and the parameters in it: companion identify FLIGHT.tlog --out ... .
+# It writes every loop in the cascade form below, each number's source and its fit on a held-out
+# part of the flight (docs/identify.md). By hand, either form:
+#
+# (1) The autopilot's own cascade (what companion identify writes):
+#   altitude:
+#     K_eq: 25.1       # m/s² per unit of the controller's output (ArduPilot: throttle; g / hover throttle)
+#     T_p: 0.008       # propulsion time constant (s), fitted from the motors to the acceleration
+#     T_1: 3.7         # drag time constant (s)
+#     tau: 0.006       # delay (s)
+#     assumed: false
+#     controller:      # e = x_ref − x → u:  r* = outer_p e;  y = rate(r*, ẋ);  u0 = accel(y, ẍ);  u = scale F_o u0
+#       kind: cascade
+#       outer_p: 1.0                                        # PSC_POSZ_P / MPC_Z_P / ATC_ANG_YAW_P (1/s)
+#       rate: {P: 5.0, I: 0.0, D: 0.0, error_hz: 5.0, d_hz: 5.0}   # PSC_VELZ_* / MPC_Z_VEL_*_ACC / ATC_RAT_YAW_*
+#       accel: {P: 0.5, I: 1.0, error_hz: 20.0}             # optional: ArduPilot's PSC_ACCZ_*
+#       accel_feedback_hz: 20.0                             # with accel only: INS_ACCEL_FILTER
+#       rate_feedback_hz: 0.0                               # the rate's feedback filter (yaw: INS_GYRO_FILTER)
+#       scale: 0.1                                          # output units per the stage's (ArduPilot altitude:
+#                                                           #   0.001 throttle per cm/s² = 0.1 per m/s²)
+#       output_hz: 2.0                                      # low-pass on the output (ArduCopter's throttle filter)
+#     # optional in each PID: I, D, error_hz (FLTE), d_hz (FLTD), target_hz (FLTT), ff (FF); 0 = off
+#     identified: {...}  # optional, free-form: what companion identify measured (kept as written)
+#
+# (2) The paper's PD loop (the shipped QDrone and F550 profiles):
+# Each loop follows the model of paper section 2:
 #   M x'' = f − (M / T_1) x' + F_ext,   T_p f' + f = K_p u(t − tau),   u = K_c e + K_d e'
 # with K_p = K_eq · M (paper §3.2: K_eq = K_p / m): K_eq is the acceleration (m/s², or rad/s²)
 # per unit of controller output.

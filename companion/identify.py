@@ -454,7 +454,7 @@ def r2(y: Array, yhat: Array) -> float:
 
 
 def fit_plant(u: Array, accel: Array, rate: Array, fit: NDArray[np.bool_],
-              holdout: NDArray[np.bool_]) -> PlantFit:
+              holdout: NDArray[np.bool_], *, rate_hz: float = RATE_HZ) -> PlantFit:
     """Fit ``accel = Σ k_i L(u_i) − rate / T_1 + c`` on ``fit``, score it on ``holdout``.
 
     ``u`` has one column per input. A grid over T_p (2 ms–0.5 s) and τ (0–0.15 s), then a
@@ -463,7 +463,7 @@ def fit_plant(u: Array, accel: Array, rate: Array, fit: NDArray[np.bool_],
     u2 = u.reshape(len(u), -1)
 
     def solve(tp: float, tau: float) -> tuple[float, Array]:
-        x = np.column_stack([lag(u2, tp, tau), -rate, np.ones_like(rate)])
+        x = np.column_stack([lag(u2, tp, tau, rate_hz), -rate, np.ones_like(rate)])
         theta = np.asarray(np.linalg.lstsq(x[fit], accel[fit], rcond=None)[0], dtype=np.float64)
         resid = accel[fit] - x[fit] @ theta
         return float(resid @ resid), theta
@@ -483,7 +483,7 @@ def fit_plant(u: Array, accel: Array, rate: Array, fit: NDArray[np.bool_],
                             options={"xatol": 1e-4, "fatol": 1e-9, "maxiter": 200})
     tp, tau = math.exp(float(res.x[0])), max(float(res.x[1]), 0.0)
     _, theta = solve(tp, tau)
-    x = np.column_stack([lag(u2, tp, tau), -rate, np.ones_like(rate)])
+    x = np.column_stack([lag(u2, tp, tau, rate_hz), -rate, np.ones_like(rate)])
     pred = x @ theta
     n = u2.shape[1]
     return PlantFit(k=tuple(float(v) for v in theta[:n]), inv_T_1=float(theta[n]),

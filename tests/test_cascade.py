@@ -180,3 +180,15 @@ def test_a_pd_base_over_a_filtered_cascade_controller_ratio_is_rolled_off_not_im
     assert abs(complex(h(2j * np.pi * 40 * ROLL_OFF_HZ))) == pytest.approx(h.hf_gain, rel=0.05)
     casc = replace(BASE, loops=replace(BASE.loops, yaw=air))
     TidTransform(casc, BASE)  # every feature realisable, yaw_out included
+
+
+@pytest.mark.parametrize("path", sorted(AIRFRAMES.glob("arducopter-sitl-*.yaml")), ids=lambda p: p.stem)
+def test_the_identified_sitl_profiles_map_onto_themselves_exactly_and_onto_the_base(path: Path) -> None:
+    p = load_profile(path)  # made by `companion identify` (docs/identify.md)
+    alt = p.loops.altitude
+    assert alt.controller is not None and not alt.assumed and alt.controller.accel is not None
+    assert TidTransform(p, p).is_identity
+    t = TidTransform(p, BASE)
+    h = t.ratios["e_z"]
+    assert all(q.real < 0 for q in h.poles())
+    assert h.hf_gain == pytest.approx(p.mass_kg / BASE.mass_kg, rel=1e-6)  # the masses, at s → ∞
