@@ -55,7 +55,7 @@ loops:
       parameters: {ATC_ANG_RLL_P: 15.0, ATC_RAT_RLL_D: 0.0008, ATC_RAT_RLL_FF: 0.0, ATC_RAT_RLL_FLTD: 60.0,
         ATC_RAT_RLL_FLTE: 0.0, ATC_RAT_RLL_FLTT: 60.0, ATC_RAT_RLL_I: 0.048, ATC_RAT_RLL_P: 0.048, INS_GYRO_FILTER: 120.0}
   yaw:
-    K_eq: 24.3374
+    K_eq: 24.8274
     T_p: 0.00250647
     T_1: 0.85716
     tau: 0.0
@@ -69,9 +69,10 @@ loops:
       scale: 1.0
       output_hz: 0.0
     identified:
-      notes: [K_eq = 0.5 × 4 motors × PWM per throttle (1403.4) × the fit's gain, 'T_p, tau, T_1 fitted
-          from the motors'' PWM deviations to the yaw acceleration, spin ++-- measured', 'inertia assumed:
-          scaled from the base QDrone''s by mass^(5/3); give --inertia-yaw to replace it']
+      notes: ['K_eq fitted on the yaw controller''s output (ArduPilot''s PID_TUNING: each motor moves
+          715.8 µs per unit of it)', 'T_p, tau, T_1 fitted from the motors'' PWM deviations to the yaw
+          acceleration, spin ++-- measured', 'inertia assumed: scaled from the base QDrone''s by mass^(5/3);
+          give --inertia-yaw to replace it']
       fit_r2: 0.997565
       holdout_r2: 0.997687
       fit_s: 16.005

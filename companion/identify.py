@@ -697,16 +697,21 @@ def _attitude_loop(flight: Flight, name: str, alt: LoopResult, pwm_per_thr: floa
 def _mixer_gains(flight: Flight, name: str, dev: Array) -> Array | None:
     """Each motor's PWM (about the motors' mean) per unit of the controller's output, from
     ArduPilot's PID_TUNING where the log has it for this axis (yaw 3, roll 1), by least squares
-    over the airborne time; None without it, or where it does not explain the motors (R² < 0.9)."""
+    over the airborne time with no motor at its limit; None without it, or where it does not
+    explain the motors (R² < 0.9)."""
     raw = flight.pid_out.get(3 if name == "yaw" else 1)
-    if raw is None:
+    if raw is None or not flight.airborne.any():
         return None
+    # a motor at its limit cannot follow the mixer (a light, powerful airframe hovering at 12 %
+    # throttle runs out of yaw at its minimum): only the samples where none is clipped
+    pwm = flight.pwm[flight.airborne]
+    unclipped = np.all((flight.pwm > pwm.min(axis=0) + 2.0) & (flight.pwm < pwm.max(axis=0) - 2.0), axis=1)
     best: tuple[float, Array] | None = None
     # PID_TUNING has no timestamp and its arrival lags by tens of ms: the motors' PWM comes
     # from the same loop iteration, so the shift that explains them best is the alignment
     for shift in range(-int(0.1 * RATE_HZ), int(0.1 * RATE_HZ) + 1):
         u = np.roll(raw, shift)
-        ok = np.isfinite(u) & flight.airborne
+        ok = np.isfinite(u) & flight.airborne & unclipped
         if shift > 0:
             ok[:shift] = False
         elif shift < 0:

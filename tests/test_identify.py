@@ -228,3 +228,59 @@ def test_the_yaw_loop_is_fitted_on_pid_tunings_output_aligned_to_the_motors(tmp_
     assert yaw.loop.T_p + yaw.loop.tau == pytest.approx(0.015, abs=0.003)
     assert abs(yaw.loop.T_1 - 0.5) < 0.05
     assert result.spin == tuple(int(v) for v in YAW_SPIN)  # measured, not the frame's table
+
+
+# --------------------------------------------------------------------------------------------
+# Real ArduPilot output, offline: a flight recorded from ArduCopter SITL (bench/identify_sitl.py)
+
+DATA = Path(__file__).resolve().parent / "data"
+
+
+def _shove_truth(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(t s, z up) of the autopilot, and the SIM_SHOVE_Z it was set to over time, from a GCS-side
+    recording: each PARAM_VALUE echo stamped with the autopilot's latest time_boot_ms, as the
+    harness that set them stamped them."""
+    from companion.tlog import read_tlog
+
+    now, shove_t, shove_v, pos = 0, [], [], []
+    duration = 0.0
+    for rec in read_tlog(path):
+        m = rec.received.message
+        if isinstance(m, Attitude):
+            now = m.time_boot_ms
+        elif isinstance(m, LocalPositionNed) and rec.received.component_id == 1:
+            pos.append((m.time_boot_ms / 1e3, -m.z))
+        elif isinstance(m, ParamValue) and m.param_id == "SIM_SHOVE_Z":
+            shove_t.append(now / 1e3)
+            shove_v.append(m.param_value)
+        elif isinstance(m, ParamValue) and m.param_id == "SIM_SHOVE_TIME" and m.param_value > 0:
+            duration = m.param_value / 1e3
+            start = now / 1e3
+    p = np.array(sorted(set(pos)))
+    t, v = np.array(shove_t), np.array(shove_v)
+    keep = (t >= start) & (t < start + duration)
+    return p[:, 0], p[:, 1], np.concatenate([[start], t[keep], [start + duration]]), \
+        np.concatenate([[v[keep][0] if keep.any() else 0.0], v[keep], [0.0]])
+
+
+def test_a_real_arducopter_flight_is_identified_and_predicts_a_shove_it_never_saw() -> None:
+    flight = load_flight(DATA / "arducopter-sitl-quad-excitation.tlog")
+    assert flight.flavour == "ardupilot" and flight.motors == 4 and flight.segments
+    result = identify(flight, mass_kg=3.0)
+    alt, yaw = result.loops["altitude"], result.loops["yaw"]
+    assert alt.fit is not None and alt.fit.r2_holdout > 0.99
+    assert yaw.fit is not None and yaw.fit.r2_holdout > 0.99 and "PID_TUNING" in yaw.notes[0]
+    assert result.spin == (1, 1, -1, -1)  # ArduPilot's quad +: measured
+    shipped = load_profile(AIRFRAMES / "arducopter-sitl-quad.yaml")  # what identify wrote from it
+    assert alt.loop.K_eq == pytest.approx(shipped.loops.altitude.K_eq, rel=1e-4)
+    assert alt.loop.T_p == pytest.approx(shipped.loops.altitude.T_p, rel=1e-3)
+    # SITL's 15 N shove on the 3 kg quad, which no fit saw: the loop model's predicted e_z
+    t_pos, z, times, values = _shove_truth(DATA / "arducopter-sitl-quad-shove-15n.tlog")
+    assert 4.5 < values.max() < 5.5  # 15 N / 3 kg, a raised cosine's peak
+    grid = np.arange(times[0] - 2.0, times[-1] + 4.0, 1.0 / RATE)
+    idx = np.searchsorted(times, grid, side="right") - 1
+    accel_down = np.where((idx >= 0) & (grid < times[-1]), values[np.clip(idx, 0, None)], 0.0)
+    e_meas = float(np.mean(z[(t_pos > times[0] - 2.0) & (t_pos < times[0])])) - np.interp(grid, t_pos, z)
+    e_pred = error_response(alt.loop, grid, -accel_down)
+    r2 = 1.0 - np.sum((e_meas - e_pred) ** 2) / np.sum((e_meas - e_meas.mean()) ** 2)
+    assert e_meas.max() > 0.1 and r2 > 0.95, r2
