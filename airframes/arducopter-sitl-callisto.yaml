@@ -57,7 +57,7 @@ loops:
       parameters: {ATC_ANG_RLL_P: 7.0, ATC_RAT_RLL_D: 0.00375, ATC_RAT_RLL_FF: 0.0, ATC_RAT_RLL_FLTD: 10.0,
         ATC_RAT_RLL_FLTE: 0.0, ATC_RAT_RLL_FLTT: 20.0, ATC_RAT_RLL_I: 0.455, ATC_RAT_RLL_P: 0.455, INS_GYRO_FILTER: 20.0}
   yaw:
-    K_eq: 3.61731
+    K_eq: 3.67113
     T_p: 0.00843077
     T_1: 1.35996
     tau: 0.00649115
@@ -72,7 +72,7 @@ loops:
       output_hz: 0.0
     identified:
       notes: ['K_eq fitted on the yaw controller''s output (ArduPilot''s PID_TUNING: each motor moves
-          381.5 µs per unit of it)', 'T_p, tau, T_1 fitted from the motors'' PWM deviations to the yaw
+          387.2 µs per unit of it)', 'T_p, tau, T_1 fitted from the motors'' PWM deviations to the yaw
           acceleration, spin +-+-+-+- measured', 'inertia assumed: scaled from the base QDrone''s by mass^(5/3);
           give --inertia-yaw to replace it']
       fit_r2: 0.999375

@@ -55,8 +55,8 @@ loops:
       parameters: {ATC_ANG_RLL_P: 15.0, ATC_RAT_RLL_D: 0.0008, ATC_RAT_RLL_FF: 0.0, ATC_RAT_RLL_FLTD: 60.0,
         ATC_RAT_RLL_FLTE: 0.0, ATC_RAT_RLL_FLTT: 60.0, ATC_RAT_RLL_I: 0.048, ATC_RAT_RLL_P: 0.048, INS_GYRO_FILTER: 120.0}
   yaw:
-    K_eq: 24.8274
-    T_p: 0.00250647
+    K_eq: 26.4383
+    T_p: 0.00250645
     T_1: 0.85716
     tau: 0.0
     inertia_kg_m2: 0.0102034
@@ -70,7 +70,7 @@ loops:
       output_hz: 0.0
     identified:
       notes: ['K_eq fitted on the yaw controller''s output (ArduPilot''s PID_TUNING: each motor moves
-          715.8 µs per unit of it)', 'T_p, tau, T_1 fitted from the motors'' PWM deviations to the yaw
+          762.2 µs per unit of it)', 'T_p, tau, T_1 fitted from the motors'' PWM deviations to the yaw
           acceleration, spin ++-- measured', 'inertia assumed: scaled from the base QDrone''s by mass^(5/3);
           give --inertia-yaw to replace it']
       fit_r2: 0.997565

@@ -55,7 +55,7 @@ loops:
       parameters: {ATC_ANG_RLL_P: 4.5, ATC_RAT_RLL_D: 0.0036, ATC_RAT_RLL_FF: 0.0, ATC_RAT_RLL_FLTD: 20.0,
         ATC_RAT_RLL_FLTE: 0.0, ATC_RAT_RLL_FLTT: 20.0, ATC_RAT_RLL_I: 0.135, ATC_RAT_RLL_P: 0.135, INS_GYRO_FILTER: 20.0}
   yaw:
-    K_eq: 14.1568
+    K_eq: 14.2462
     T_p: 0.0120353
     T_1: 0.495836
     tau: 0.00167989
@@ -70,7 +70,7 @@ loops:
       output_hz: 0.0
     identified:
       notes: ['K_eq fitted on the yaw controller''s output (ArduPilot''s PID_TUNING: each motor moves
-          406.2 µs per unit of it)', 'T_p, tau, T_1 fitted from the motors'' PWM deviations to the yaw
+          408.8 µs per unit of it)', 'T_p, tau, T_1 fitted from the motors'' PWM deviations to the yaw
           acceleration, spin ++-- measured', 'inertia assumed: scaled from the base QDrone''s by mass^(5/3);
           give --inertia-yaw to replace it']
       fit_r2: 0.99988

@@ -67,6 +67,8 @@ MIN_R2 = 0.9
 MIN_ALTITUDE_SPAN_M = 0.03
 """The least altitude excursion (5th to 95th percentile) that counts as an excitation."""
 MIN_YAW_SPAN_RAD = math.radians(3.0)
+MIXER_FIT_HZ = 10.0
+"""The low-pass on both sides of the motors-per-unit-of-output regression (PID_TUNING's jitter)."""
 AIRBORNE_MIN_M = 0.5
 """Samples with the motors running this far above where they stood still count as airborne."""
 
@@ -706,12 +708,18 @@ def _mixer_gains(flight: Flight, name: str, dev: Array) -> Array | None:
     # throttle runs out of yaw at its minimum): only the samples where none is clipped
     pwm = flight.pwm[flight.airborne]
     unclipped = np.all((flight.pwm > pwm.min(axis=0) + 2.0) & (flight.pwm < pwm.max(axis=0) - 2.0), axis=1)
+    # both sides low-passed (zero phase): PID_TUNING is sampled at 100 Hz and placed by its arrival,
+    # whose jitter is tens of ms, noise in the regressor that would bias the gains low
+    sos = signal.butter(2, MIXER_FIT_HZ, fs=RATE_HZ, output="sos")
+    dev = np.asarray(signal.sosfiltfilt(sos, dev, axis=0), dtype=np.float64)
     best: tuple[float, Array] | None = None
     # PID_TUNING has no timestamp and its arrival lags by tens of ms: the motors' PWM comes
     # from the same loop iteration, so the shift that explains them best is the alignment
-    for shift in range(-int(0.1 * RATE_HZ), int(0.1 * RATE_HZ) + 1):
-        u = np.roll(raw, shift)
-        ok = np.isfinite(u) & flight.airborne & unclipped
+    for shift in range(-int(0.1 * RATE_HZ), int(0.1 * RATE_HZ) + 1, 2):
+        shifted = np.roll(raw, shift)
+        ok = np.isfinite(shifted) & flight.airborne & unclipped
+        u = np.asarray(signal.sosfiltfilt(sos, np.where(np.isfinite(shifted), shifted, 0.0)),
+                       dtype=np.float64)
         if shift > 0:
             ok[:shift] = False
         elif shift < 0:
