@@ -12,6 +12,8 @@
     │                              of another format version
     ├── ScenarioError(reason)      a simulator scenario name or option is not understood
     ├── ConfigError(reason)        a service option or the environment it runs in is unusable
+    ├── IdentifyError(reason)      a flight cannot identify an airframe's loops: a stream or a
+    │                              parameter missing, an excitation too small, a poor fit
     ├── ExcitationRefused(reason)  the vehicle is not in a state an excitation flight may start
     │                              from (not armed, too low, a mode it may not command, PX4)
     └── LinkError                  something went wrong on the MAVLink link
@@ -81,6 +83,10 @@ class LinkError(CompanionError):
 
 class ConfigError(CompanionError):
     """Raised when a service option, a key file or the event-log folder is unusable."""
+
+
+class IdentifyError(CompanionError):
+    """Raised when a flight cannot identify a loop: what is missing or too poor, and why."""
 
 
 class ExcitationRefused(CompanionError):
