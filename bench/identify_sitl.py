@@ -33,7 +33,7 @@ import identify_proof as proof  # noqa: E402
 from ardupilot import ArduCopterSitl  # noqa: E402
 from conftest import find_launcher  # noqa: E402
 
-from companion.profile import default_base_path, load_profile  # noqa: E402
+from companion.profile import default_base_path  # noqa: E402
 
 FORCES = {"quad": (9.0, 4.8, 15.0), "hexa": (9.0,), "freestyle": (4.8,), "callisto": (15.0,)}
 
@@ -139,7 +139,6 @@ def main() -> int:
 
             print(f"| {key} | {s.force_n:g} N | {verdict(replay(s.tlog, str(run.profile_path)))} | "
                   f"{verdict(replay(s.tlog, base))} | {'yes' if threshold(s) else 'no'} |")
-    load_profile(base)
     return 0
 
 
