@@ -385,9 +385,14 @@ def _hands(kind: InteractionKind, count: int, seed: int, rate_hz: float,
     people = [person]
     for _ in range(count - 1):
         again = draw_person(rng, cfg)
+        habits = person.habits
+        if habits is not None:  # the same family and arm; the timing and size habits redrawn
+            redrawn = again.habits if again.habits is not None else habits
+            habits = replace(redrawn, family=habits.family, stiffness=habits.stiffness,
+                             damping=habits.damping)
         people.append(replace(again, stiffness=person.stiffness, damping=person.damping,
                               yaw_stiffness=person.yaw_stiffness, yaw_damping=person.yaw_damping,
-                              force_scale=person.force_scale, shape=person.shape))
+                              force_scale=person.force_scale, shape=person.shape, habits=habits))
     return [hand_profile(p, kind, rate_hz, cfg) for p in people]
 
 

@@ -21,6 +21,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -111,6 +112,7 @@ class SimJob:
     decimation: int
     transform: bool = True  # False: the airframe's own features (no TID), for the transfer suite
     people: str = "force"
+    families: tuple[str, ...] = ("classic",)  # the families of people (companion.sim.people)
 
 
 def simulate_one(job: SimJob) -> Recording:
@@ -119,7 +121,7 @@ def simulate_one(job: SimJob) -> Recording:
     from companion.sim.people import PeopleConfig
     from companion.sim.scenarios import simulate
 
-    people = dc_replace(PeopleConfig(), model=job.people)  # type: ignore[arg-type]
+    people = dc_replace(PeopleConfig(), model=job.people, families=job.families)  # type: ignore[arg-type]
     r = simulate(job.airframe, job.scenario, job.seed, duration_s=job.duration_s, people=people)
     base = job.base if job.transform else job.airframe
     pipe = FeaturePipeline(job.airframe, base)
@@ -209,7 +211,10 @@ def _cache_key(j: SimJob) -> str:
             h.update(Path(prof.path).read_bytes())
         except OSError:
             h.update(repr(prof).encode())
-    h.update(json.dumps([j.scenario, j.seed, j.duration_s, j.decimation, j.transform, j.people]).encode())
+    key: list[Any] = [j.scenario, j.seed, j.duration_s, j.decimation, j.transform, j.people]
+    if j.families != ("classic",):
+        key.append(list(j.families))
+    h.update(json.dumps(key).encode())
     return h.hexdigest()[:32]
 
 

@@ -22,9 +22,18 @@ import numpy as np
 
 from companion.train.data import Interaction
 
-__all__ = ["Score", "score_recording"]
+__all__ = ["LENGTHS", "Score", "length_class", "score_recording"]
 
 DEFAULT_GRACE_S = 0.5
+
+#: interaction lengths reported apart (s): a slow pull must be found as reliably as a quick one
+LENGTHS: tuple[tuple[str, float, float], ...] = (
+    ("a: < 1 s", 0.0, 1.0), ("b: 1-2 s", 1.0, 2.0), ("c: >= 2 s", 2.0, float("inf")))
+
+
+def length_class(seconds: float) -> str:
+    """The :data:`LENGTHS` class of an interaction that lasted ``seconds``."""
+    return next(name for name, lo, hi in LENGTHS if lo <= seconds < hi)
 
 
 @dataclass
@@ -38,6 +47,8 @@ class Score:
     latencies_s: list[float] = field(default_factory=list)
     missed: list[str] = field(default_factory=list)
     false: list[str] = field(default_factory=list)
+    #: [found, interactions] by how long the interaction lasted (:data:`LENGTHS`)
+    by_length: dict[str, list[int]] = field(default_factory=dict)
 
     def add(self, other: Score) -> Score:
         self.interactions += other.interactions
@@ -49,6 +60,10 @@ class Score:
         self.latencies_s.extend(other.latencies_s)
         self.missed.extend(other.missed)
         self.false.extend(other.false)
+        for k, (d, n) in other.by_length.items():
+            mine = self.by_length.setdefault(k, [0, 0])
+            mine[0] += d
+            mine[1] += n
         return self
 
     @property
@@ -66,6 +81,7 @@ class Score:
             "negatives_clear": self.negatives_clear, "false_in_positives": self.false_in_positives,
             "latency_p50_s": round(self.latency(0.5), 3) if self.latencies_s else None,  # type: ignore[dict-item]
             "latency_p95_s": round(self.latency(0.95), 3) if self.latencies_s else None,  # type: ignore[dict-item]
+            "by_length": {k: list(v) for k, v in sorted(self.by_length.items())},  # type: ignore[dict-item]
         }
 
 
@@ -78,6 +94,9 @@ def score_recording(name: str, interactions: Sequence[Interaction], fired_us: It
     for it in mine:
         hits = [k for k, t in enumerate(fired) if it.start_us <= t <= it.end_us + grace_s * 1e6]
         s.interactions += 1
+        bucket = s.by_length.setdefault(length_class((it.end_us - it.start_us) / 1e6), [0, 0])
+        bucket[1] += 1
+        bucket[0] += int(bool(hits))
         if hits:
             s.detected += 1
             s.latencies_s.append((fired[hits[0]] - it.start_us) / 1e6)
