@@ -46,6 +46,11 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     p.add_argument("--leave-one-flight-out", action="store_true",
                    help="SYT: train one model per real flight, each without it, into OUT/<flight> "
                         "(the simulated data is shared)")
+    p.add_argument("--families", default="own",
+                   help="families of people to train on, comma-separated (default: own = every family "
+                        "of companion.sim.people but the blind judge; classic = the paper's people)")
+    p.add_argument("--exclude-family", action="append", default=[],
+                   help="leave a family of people out (for companion evaluate --suite holdout-family)")
     p.add_argument("--lstm", default="200,100", help="LSTM layer sizes (default 200,100)")
     p.add_argument("--dense", type=int, default=50)
     p.add_argument("--dropout", type=float, default=0.2)
@@ -73,7 +78,12 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     e = sub.add_parser("evaluate", help="run held-out evaluation suites through the streaming path")
     e.add_argument("--model", required=True, action="append", help="model folder (real-syt: several)")
     e.add_argument("--suite", required=True, action="append",
-                   choices=("base", "wind", "moving", "cddp-vs-sdp", "transfer", "syt", "real-syt"))
+                   choices=("base", "wind", "moving", "cddp-vs-sdp", "transfer", "syt", "real-syt",
+                            "holdout-family"))
+    e.add_argument("--family", default="blind",
+                   help="holdout-family: the family of people held out (default: blind, the judge written "
+                        "blind; the model's card must not list it)")
+    e.add_argument("--no-paper", action="store_true", help="leave the paper's own network out")
     e.add_argument("--count", type=int, default=500, help="scenarios per suite (default 500)")
     e.add_argument("--duration", type=float, default=12.0)
     e.add_argument("--base", default=str(REPO / "airframes" / "qdrone-base.yaml"))
@@ -117,6 +127,24 @@ def _sha(path: str) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+def _families(spec: str, exclude: list[str]) -> tuple[str, ...]:
+    """The families of people to train on: ``own``, ``classic`` or a comma-separated list, less
+    ``exclude``; the blind judge never (it is only for scoring)."""
+    from companion.sim.people import FAMILIES, OWN_FAMILIES
+
+    names = list(OWN_FAMILIES) if spec == "own" else [f.strip() for f in spec.split(",") if f.strip()]
+    unknown = [f for f in [*names, *exclude] if f not in FAMILIES]
+    if unknown:
+        raise ValueError(f"unknown families of people {unknown}; expected names from {list(FAMILIES)}")
+    if "blind" in names:
+        raise ValueError("the blind family is a held-out judge (companion.sim.blind_people): "
+                         "it is never trained on")
+    kept = tuple(f for f in names if f not in exclude)
+    if not kept:
+        raise ValueError(f"--families {spec!r} less --exclude-family {exclude} leaves no family")
+    return kept
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     try:
         import torch  # noqa: F401
@@ -149,10 +177,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
                           threads=max(0, args.threads),
                           max_minutes=args.max_minutes, seed=args.seed)
         decimation = round(1000.0 / cfg.rate_hz)
+        families = _families(args.families, args.exclude_family)
         pos, neg = recipes.scenarios(args.isp)
         seeds = range(args.seeds)
-        jobs = [SimJob(a, base, s, seed, args.duration, decimation) for a in frames for s in (*pos, *neg)
-                for seed in seeds]
+        jobs = [SimJob(a, base, s, seed, args.duration, decimation, families=families)
+                for a in frames for s in (*pos, *neg) for seed in seeds]
         if not args.quiet:
             print(f"simulating {len(jobs)} scenarios ({len(pos)} with {args.isp}, {len(neg)} without, "
                   f"{args.seeds} seeds, {len(frames)} airframes, {args.duration:g} s each)", file=sys.stderr)
@@ -190,6 +219,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if args.search:
             return _search(args, cfg, train, val, test)
         return _train_and_save(args, cfg, base, frames, pos, neg, train, val, test, real, t0)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     except CompanionError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -224,6 +256,8 @@ def _train_and_save(args: argparse.Namespace, cfg: Any, base: Any, frames: list[
                           for a in frames],
             "base": {"name": base.name, "sha256": _sha(base.path)},
             "scenarios": {"positives": list(pos), "negatives": list(neg)},
+            "people": {"families": list(_families(args.families, args.exclude_family)),
+                       "excluded_families": list(args.exclude_family)},
             "seeds": [0, args.seeds], "eval_seeds_from": EVAL_SEED_START, "duration_s": args.duration,
             "real_flights": [r.name for r in real], "excluded_flights": list(args.exclude_flight),
             "recordings": {"train": len(train), "validation": len(val), "test": len(test)},
@@ -372,7 +406,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                 return 2
             results = evaluate_suite(args.model[0], suite, base=base, test=test, count=args.count,
                                      duration_s=args.duration, workers=args.jobs or None,
-                                     progress=_progress(suite, False))
+                                     progress=_progress(suite, False), family=args.family,
+                                     paper=not args.no_paper)
             for r in results:
                 _print(r)
             all_results[suite] = {r.label: _as_json(r) for r in results}
@@ -404,8 +439,11 @@ def _total(results: list[Any]) -> Any:
 
 
 def _as_json(r: Any) -> dict[str, Any]:
-    return {"scenarios": r.scenarios, "model": r.model.summary(), "baseline": r.baseline.summary(),
-            "missed": r.model.missed[:20], "false": r.model.false[:20]}
+    out = {"scenarios": r.scenarios, "model": r.model.summary(), "baseline": r.baseline.summary(),
+           "missed": r.model.missed[:20], "false": r.model.false[:20]}
+    if getattr(r, "paper", None) is not None:
+        out["paper_network"] = r.paper.summary()
+    return out
 
 
 def _print(r: Any) -> None:
@@ -427,6 +465,18 @@ def _print(r: Any) -> None:
     print(f"\nLSTM: {rec} of interactions detected, {m.false_detections} false detections "
           f"({m.false_in_positives} of them beside an interaction), latency p50/p95 {lat(m)}")
     print(f"baseline: {brec} detected, {b.false_detections} false detections, latency p50/p95 {lat(b)}")
+    p = getattr(r, "paper", None)
+    if p is not None:
+        prec = f"{100 * p.recall:.1f}%" if p.interactions else "-"
+        print(f"paper's network: {prec} detected, {p.false_detections} false detections "
+              f"({p.negatives - p.negatives_clear} of {p.negatives} negatives fired), "
+              f"latency p50/p95 {lat(p)}")
+    if m.by_length:
+        cols = [(k, m.by_length[k], b.by_length.get(k, [0, 0]),
+                 p.by_length.get(k, [0, 0]) if p is not None else None) for k in sorted(m.by_length)]
+        print("by length: " + "; ".join(
+            f"{k[3:]}: LSTM {d[0]}/{d[1]}, baseline {e[0]}/{e[1]}" + (f", paper {q[0]}/{q[1]}" if q else "")
+            for k, d, e, q in cols))
     if m.missed:
         print(f"missed: {', '.join(m.missed[:8])}{' …' if len(m.missed) > 8 else ''}")
     if m.false:

@@ -18,7 +18,13 @@ cddp-vs-sdp   double pulls and single pulls, for the CDDP model (1:1)
 transfer      the hexarotor, 1:1, through the TID and again without it (the same runs)
 syt           twists against pushes, brushes, collisions, wind (1:1)
 real-syt      the real QDrone flights each model was not trained on (its card says which)
+holdout-      people of one family the model was never trained on (``family``; default
+family        ``blind``, the judge written blind: :mod:`companion.sim.blind_people`), 1:1
 ============  =========================================================================
+
+Where the paper's own network is found (:mod:`companion.train.papernet`), SDP suites also run it
+on the same TID stream, at 1 kHz as it flew, with its own decision rule: its column stands
+beside the model's and the threshold's.
 """
 
 from __future__ import annotations
@@ -44,7 +50,8 @@ from companion.train.fit import baseline_signal, threshold_fired
 from companion.train.recipes import EVAL_SEED_START
 from companion.train.scoring import Score, score_recording
 
-__all__ = ["SUITES", "SuiteResult", "evaluate_real", "evaluate_suite", "plan_suite"]
+__all__ = ["SUITES", "SuiteResult", "evaluate_real", "evaluate_suite", "paper_available", "plan_suite",
+           "trained_families"]
 
 SUITES: dict[str, str] = {
     "base": "the base airframe, 1 interaction for 4 non-interactions",
@@ -54,10 +61,11 @@ SUITES: dict[str, str] = {
     "transfer": "the hexarotor, with and without the TID transform",
     "syt": "twists against pushes, brushes, collisions and wind",
     "real-syt": "the real QDrone flights the model was not trained on",
+    "holdout-family": "people of a family the model was not trained on (default: the blind judge)",
 }
 _BASE_NEG = ("hover", "push", "knock", "collision", "brush", "push+knock", "push+collision+brush")
 _SUITE_SEED = {"base": 0, "wind": 10_000, "moving": 20_000, "cddp-vs-sdp": 30_000, "transfer": 40_000,
-               "syt": 50_000}
+               "syt": 50_000, "holdout-family": 60_000}
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,6 +78,8 @@ class EvalJob:
     duration_s: float
     wind_m_s: float | None
     transform: bool
+    families: tuple[str, ...] = ("classic",)
+    paper: bool = False  # also run the paper's network (SDP)
 
 
 @dataclass
@@ -79,6 +89,7 @@ class SuiteResult:
     model: Score = field(default_factory=Score)
     baseline: Score = field(default_factory=Score)
     scenarios: int = 0
+    paper: Score | None = None  # the paper's own network, where it ran
 
 
 def plan_suite(suite: str, isp: str, count: int) -> list[tuple[str, int, float | None, str]]:
@@ -100,6 +111,10 @@ def plan_suite(suite: str, isp: str, count: int) -> list[tuple[str, int, float |
     elif suite == "cddp-vs-sdp":
         n_pos = count // 2
         pos, neg = ["cddp"], ["sdp"]
+    elif suite == "holdout-family":
+        n_pos = count // 2
+        pos = [isp]
+        neg = [*_BASE_NEG, "wind", "wind+knock", *(["sdp"] if isp == "cddp" else [])]
     elif suite == "transfer":
         n_pos = count // 2
         pos, neg = [isp], list(_BASE_NEG)
@@ -129,13 +144,34 @@ def _baseline_of(model: Model) -> tuple[str, float] | None:
     return str(b["feature"]), float(b["threshold"])
 
 
-def run_job(job: EvalJob) -> tuple[str, tuple[Interaction, ...], list[float], list[float]]:
-    """One scenario through the streaming path: (name, interactions, model and baseline detection
-    times, µs)."""
+@functools.lru_cache(maxsize=1)
+def _paper() -> Any:
+    from companion.train import papernet
+
+    return papernet.PaperWeights.load(papernet.PAPER_NETWORK_DIR)
+
+
+def paper_available() -> str | None:
+    """None where the paper's network can run here, else why not (one line)."""
+    try:
+        _paper()
+    except (ImportError, ModelError) as exc:
+        return str(exc)
+    return None
+
+
+JobResult = tuple[str, tuple[Interaction, ...], list[float], list[float], list[float] | None]
+
+
+def run_job(job: EvalJob) -> JobResult:
+    """One scenario through the streaming path: (name, interactions, model, baseline and paper
+    network detection times, µs; the paper's None where it did not run)."""
+    from companion.sim.people import PeopleConfig
     from companion.sim.scenarios import simulate
 
     model = _model(job.model_path)
-    r = simulate(job.airframe, job.scenario, job.seed, duration_s=job.duration_s, wind_m_s=job.wind_m_s)
+    r = simulate(job.airframe, job.scenario, job.seed, duration_s=job.duration_s, wind_m_s=job.wind_m_s,
+                 people=PeopleConfig(families=job.families))
     pipe = FeaturePipeline(job.airframe, job.base if job.transform else job.airframe)
     det = Detector(model)
     b = _baseline_of(model)
@@ -143,9 +179,20 @@ def run_job(job: EvalJob) -> tuple[str, tuple[Interaction, ...], list[float], li
     is_yaw = b is not None and b[0] == "|yaw|"
     runs: list[tuple[list[np.ndarray[Any, Any]], list[np.ndarray[Any, Any]]]] = []
     fired: list[float] = []
+    paper: Any = None
+    paper_fired: list[float] | None = None
+    if job.paper:
+        from companion.train.papernet import PaperDetector
+
+        paper, paper_fired = PaperDetector(_paper()), []
     for batches in pipe.stream(Received(1, 1, m) for _, m in r.messages):
         for batch in batches:
             fired.extend(d.time_us for d in det.push(batch))
+            if paper is not None and paper_fired is not None:
+                v = batch.tid
+                got, _ = paper.push(batch.time_us, v["e_z"], v["xacc"], v["yacc"], v["zacc"], v["roll"],
+                                    v["pitch"], v["yaw"])
+                paper_fired.extend(float(t) for t in got)
             for seg in bsteps.push(batch):
                 if seg.start or not runs:  # the baseline's rule restarts with the detector's
                     runs.append(([], []))
@@ -161,25 +208,51 @@ def run_job(job: EvalJob) -> tuple[str, tuple[Interaction, ...], list[float], li
                               tuple((a * 1000.0, c * 1000.0) for a, c in e["pulls_ms"]))
                   for e in d["events"] if "pulls_ms" in e)
     name = f"{job.airframe.name}/{job.scenario}/s{job.seed}"
-    return name, inter, fired, base_fired
+    return name, inter, fired, base_fired, paper_fired
+
+
+def trained_families(model: Model) -> tuple[str, ...]:
+    """The families of people a model was trained on (its card; before families: classic)."""
+    people = model.card.training.get("people")
+    if isinstance(people, dict) and isinstance(people.get("families"), list):
+        return tuple(str(f) for f in people["families"])
+    return ("classic",)
 
 
 def evaluate_suite(model_path: str, suite: str, *, base: Profile, test: Profile, count: int = 500,
                    duration_s: float = 12.0, workers: int | None = None,
-                   progress: Callable[[int, int], None] | None = None) -> list[SuiteResult]:
-    """Run one simulated suite; the transfer suite gives two results (with and without TID)."""
+                   progress: Callable[[int, int], None] | None = None, family: str = "blind",
+                   paper: bool = True) -> list[SuiteResult]:
+    """Run one simulated suite; the transfer suite gives two results (with and without TID).
+
+    ``family``: the held-out family of the holdout-family suite (the model must not have been
+    trained on it); ``paper``: also run the paper's network where it is found (SDP)."""
+    from companion.sim.people import FAMILIES
+
     model = _model(model_path)
     model.check_tid(base)
     isp = model.card.isp
     runs = plan_suite(suite, isp, count)
     _check_unseen(model, [seed for _, seed, _, _ in runs])
+    families = trained_families(model)
+    if suite == "holdout-family":
+        if family not in FAMILIES:
+            raise ValueError(f"unknown family {family!r}; expected one of {', '.join(FAMILIES)}")
+        if family in families:
+            raise ModelError(model.path, f"the model was trained on the {family!r} family "
+                                         f"({', '.join(families)}): it cannot be held out")
+        families = (family,)
+    with_paper = paper and isp == "sdp" and paper_available() is None
     variants = [True, False] if suite == "transfer" else [True]
-    jobs = [EvalJob(model_path, test if key == "test" else base, base, s, seed, duration_s, wind, tr)
+    jobs = [EvalJob(model_path, test if key == "test" else base, base, s, seed, duration_s, wind, tr,
+                    families, with_paper)
             for tr in variants for s, seed, wind, key in runs]
     workers = workers if workers is not None else min(os.cpu_count() or 1, 8)
-    results = {tr: SuiteResult(suite, "with TID" if tr else "without TID") for tr in variants}
+    label = f"family {family}" if suite == "holdout-family" else None
+    results = {tr: SuiteResult(suite, label or ("with TID" if tr else "without TID"),
+                               paper=Score() if with_paper else None) for tr in variants}
     grace = float(model.card.training.get("config", {}).get("grace_s", 0.5))
-    outs: list[tuple[str, tuple[Interaction, ...], list[float], list[float]]] = []
+    outs: list[JobResult] = []
     if workers <= 1:
         for i, j in enumerate(jobs):
             outs.append(run_job(j))
@@ -191,11 +264,13 @@ def evaluate_suite(model_path: str, suite: str, *, base: Profile, test: Profile,
                 outs.append(o)
                 if progress:
                     progress(i + 1, len(jobs))
-    for j, (name, inter, fired, bfired) in zip(jobs, outs, strict=True):
+    for j, (name, inter, fired, bfired, pfired) in zip(jobs, outs, strict=True):
         res = results[j.transform]
         res.scenarios += 1
         res.model.add(score_recording(name, inter, fired, isp, grace))
         res.baseline.add(score_recording(name, inter, bfired, isp, grace))
+        if res.paper is not None and pfired is not None:
+            res.paper.add(score_recording(name, inter, pfired, isp, grace))
     return [results[tr] for tr in variants]
 
 
