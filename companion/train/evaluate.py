@@ -160,6 +160,10 @@ def paper_available() -> str | None:
     return None
 
 
+#: the paper's network starts cold at the hover here: its detections in its first seconds are
+#: left out (from a zero state it is erratic for 1-2 s: its README)
+PAPER_WARM_S = 2.0
+
 JobResult = tuple[str, tuple[Interaction, ...], list[float], list[float], list[float] | None]
 
 
@@ -185,6 +189,7 @@ def run_job(job: EvalJob) -> JobResult:
         from companion.train.papernet import PaperDetector
 
         paper, paper_fired = PaperDetector(_paper()), []
+    paper_t0: float | None = None
     for batches in pipe.stream(Received(1, 1, m) for _, m in r.messages):
         for batch in batches:
             fired.extend(d.time_us for d in det.push(batch))
@@ -192,7 +197,13 @@ def run_job(job: EvalJob) -> JobResult:
                 v = batch.tid
                 got, _ = paper.push(batch.time_us, v["e_z"], v["xacc"], v["yacc"], v["zacc"], v["roll"],
                                     v["pitch"], v["yaw"])
-                paper_fired.extend(float(t) for t in got)
+                if paper_t0 is None:
+                    ok = np.flatnonzero(np.isfinite(v["e_z"]))
+                    paper_t0 = float(batch.time_us[ok[0]]) if len(ok) else None
+                # on board it ran from take-off; here it starts at the hover, cold: its first
+                # PAPER_WARM_S are its warm-up, not a detection (README of the paper's network)
+                paper_fired.extend(float(t) for t in got
+                                   if paper_t0 is not None and t >= paper_t0 + PAPER_WARM_S * 1e6)
             for seg in bsteps.push(batch):
                 if seg.start or not runs:  # the baseline's rule restarts with the detector's
                     runs.append(([], []))
