@@ -443,6 +443,11 @@ def _as_json(r: Any) -> dict[str, Any]:
            "missed": r.model.missed[:20], "false": r.model.false[:20]}
     if getattr(r, "paper", None) is not None:
         out["paper_network"] = r.paper.summary()
+    if getattr(r, "roc", None):
+        out["roc"] = {k: [{"at": v, "detected": sc.detected, "interactions": sc.interactions,
+                           "false_detections": sc.false_detections, "negatives": sc.negatives,
+                           "negatives_fired": sc.negatives - sc.negatives_clear} for v, sc in pts]
+                      for k, pts in r.roc.items()}
     return out
 
 
@@ -477,6 +482,12 @@ def _print(r: Any) -> None:
         print("by length: " + "; ".join(
             f"{k[3:]}: LSTM {d[0]}/{d[1]}, baseline {e[0]}/{e[1]}" + (f", paper {q[0]}/{q[1]}" if q else "")
             for k, d, e, q in cols))
+    for k, pts in (getattr(r, "roc", None) or {}).items():
+        if pts and pts[0][1].interactions + pts[0][1].negatives:
+            unit = "P >" if k == "model" else ("e_z > (m)" if r.suite != "syt" else "|yaw| > (rad)")
+            print(f"ROC {k} ({unit}: found/interactions, false detections per 100 negatives): " + "; ".join(
+                f"{v:g}: {sc.detected}/{sc.interactions}, "
+                f"{100.0 * sc.false_detections / max(sc.negatives, 1):.0f}" for v, sc in pts))
     if m.missed:
         print(f"missed: {', '.join(m.missed[:8])}{' …' if len(m.missed) > 8 else ''}")
     if m.false:

@@ -90,6 +90,8 @@ class SuiteResult:
     baseline: Score = field(default_factory=Score)
     scenarios: int = 0
     paper: Score | None = None  # the paper's own network, where it ran
+    #: "model" / "threshold": (operating point, score) for each of ROC_P / ROC_E_Z_M (ROC_YAW_RAD)
+    roc: dict[str, list[tuple[float, Score]]] = field(default_factory=dict)
 
 
 def plan_suite(suite: str, isp: str, count: int) -> list[tuple[str, int, float | None, str]]:
@@ -164,7 +166,15 @@ def paper_available() -> str | None:
 #: left out (from a zero state it is erratic for 1-2 s: its README)
 PAPER_WARM_S = 2.0
 
-JobResult = tuple[str, tuple[Interaction, ...], list[float], list[float], list[float] | None]
+#: the operating points of the ROC reported beside each suite's own decision: the model's P
+#: thresholds and the plain threshold's (m of e_z; rad of |yaw| for twists), each held for the
+#: model's persistence
+ROC_P: tuple[float, ...] = (0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99)
+ROC_E_Z_M: tuple[float, ...] = (0.02, 0.03, 0.05, 0.08, 0.12, 0.16)
+ROC_YAW_RAD: tuple[float, ...] = (0.05, 0.1, 0.15, 0.2, 0.3)
+
+JobResult = tuple[str, tuple[Interaction, ...], list[float], list[float], list[float] | None,
+                  dict[str, list[list[float]]]]
 
 
 def run_job(job: EvalJob) -> JobResult:
@@ -190,6 +200,7 @@ def run_job(job: EvalJob) -> JobResult:
 
         paper, paper_fired = PaperDetector(_paper()), []
     paper_t0: float | None = None
+    det.trace = []
     for batches in pipe.stream(Received(1, 1, m) for _, m in r.messages):
         for batch in batches:
             fired.extend(d.time_us for d in det.push(batch))
@@ -214,12 +225,24 @@ def run_job(job: EvalJob) -> JobResult:
         for ts, xs in runs:
             t, x = np.concatenate(ts), np.concatenate(xs)
             base_fired.extend(t[threshold_fired(x, b[1], model.card.persistence_steps)].tolist())
+    roc: dict[str, list[list[float]]] = {"model": [], "threshold": []}
+    if det.trace:
+        t_p = np.concatenate([t for t, _ in det.trace])
+        p = np.concatenate([q for _, q in det.trace])
+        roc["model"] = [t_p[threshold_fired(p, thr, model.card.persistence_steps)].tolist() for thr in ROC_P]
+    if runs:
+        for thr in (ROC_YAW_RAD if is_yaw else ROC_E_Z_M):
+            at: list[float] = []
+            for ts, xs in runs:
+                t, x = np.concatenate(ts), np.concatenate(xs)
+                at.extend(t[threshold_fired(x, thr, model.card.persistence_steps)].tolist())
+            roc["threshold"].append(at)
     d = r.describe()
     inter = tuple(Interaction(e["kind"], e["start_ms"] * 1000.0, e["end_ms"] * 1000.0,
                               tuple((a * 1000.0, c * 1000.0) for a, c in e["pulls_ms"]))
                   for e in d["events"] if "pulls_ms" in e)
     name = f"{job.airframe.name}/{job.scenario}/s{job.seed}"
-    return name, inter, fired, base_fired, paper_fired
+    return name, inter, fired, base_fired, paper_fired, roc
 
 
 def trained_families(model: Model) -> tuple[str, ...]:
@@ -275,9 +298,15 @@ def evaluate_suite(model_path: str, suite: str, *, base: Profile, test: Profile,
                 outs.append(o)
                 if progress:
                     progress(i + 1, len(jobs))
-    for j, (name, inter, fired, bfired, pfired) in zip(jobs, outs, strict=True):
+    points = {"model": ROC_P, "threshold": ROC_YAW_RAD if isp == "syt" else ROC_E_Z_M}
+    for res in results.values():
+        res.roc = {k: [(v, Score()) for v in vs] for k, vs in points.items()}
+    for j, (name, inter, fired, bfired, pfired, roc) in zip(jobs, outs, strict=True):
         res = results[j.transform]
         res.scenarios += 1
+        for k, per_point in roc.items():
+            for (_, sc), f in zip(res.roc[k], per_point, strict=False):
+                sc.add(score_recording(name, inter, f, isp, grace))
         res.model.add(score_recording(name, inter, fired, isp, grace))
         res.baseline.add(score_recording(name, inter, bfired, isp, grace))
         if res.paper is not None and pfired is not None:
