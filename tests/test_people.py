@@ -36,7 +36,7 @@ def test_the_classic_family_draws_exactly_the_default_people() -> None:
 
 
 @pytest.mark.parametrize("family", WIDE)
-def test_each_family_pulls_the_base_down_3_to_25_cm_within_its_force_range(family: str) -> None:
+def test_each_family_pulls_the_base_down_5_to_25_cm_within_its_force_range(family: str) -> None:
     depths, lengths = [], []
     for seed in range(8):
         r = _pull(family, seed)
@@ -50,7 +50,7 @@ def test_each_family_pulls_the_base_down_3_to_25_cm_within_its_force_range(famil
         assert down.min() >= -1e-6  # a pull never pushes up
     assert 0.4 <= min(lengths) and max(lengths) <= 4.1
     assert max(lengths) / min(lengths) > 1.5, "durations should vary widely"
-    assert 0.02 <= min(depths) and max(depths) <= 0.32
+    assert 0.04 <= min(depths) and max(depths) <= 0.32
 
 
 def test_slow_pulls_are_drawn_and_are_gentler_than_quick_ones() -> None:

@@ -33,9 +33,11 @@ that differ in kind (docs/simulator.md says why each exists):
 * ``blind`` — :mod:`companion.sim.blind_people`, written without reading this module: a
   held-out judge, never for training.
 
-Outside ``classic``, a pull lasts 0.4–4 s (CDDP: 0.4–2 s each), draws the base down 3–25 cm
+Outside ``classic``, a pull lasts 0.4–4 s (CDDP: 0.4–2 s each), draws the base down 5–25 cm
 (log-uniform; the force that takes is kept within a seventh to three times the nominal force),
-has a sideways part of up to 35 % and a physiological tremor of 6–11 Hz.
+has a sideways part of up to 35 % and a physiological tremor of 6–11 Hz. (Shallower than 5 cm
+a pull is inside the real hover's own e_z spread, σ 2 cm: no detector can call it without
+calling the hover.)
 
 Two models of how the person behaves on another airframe (``PeopleConfig.model``):
 
@@ -260,7 +262,7 @@ def _draw_habits(rng: np.random.Generator, families: tuple[str, ...]) -> Habits 
         return float(math.exp(u(math.log(a), math.log(b))))
 
     return Habits(
-        family=family, duration_s=log_u(0.4, 4.0), depth_m=log_u(0.03, 0.25),
+        family=family, duration_s=log_u(0.4, 4.0), depth_m=log_u(0.05, 0.25),
         rise=float(u(0.1, 0.4)), fall=float(u(0.1, 0.45)), stage=float(u(0.15, 0.6)),
         stage_at=float(u(0.2, 0.55)), tremor=float(u(0.0, 0.08)), tremor_hz=float(u(6.0, 11.0)),
         tremor_phase=float(u(0.0, 2.0 * math.pi)), lateral=float(u(0.0, 0.35)),

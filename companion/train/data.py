@@ -339,12 +339,37 @@ def onset_us(inter: Interaction, isp: str, delay_s: float) -> float:
     return inter.pulls[k][0] + delay_s * 1e6 if inter.pulls else inter.start_us + delay_s * 1e6
 
 
+def evidence_us(rec: Recording, inter: Interaction, isp: str, delay_s: float) -> float:
+    """When the ISP can be told from the telemetry: :func:`onset_us`, or for a pull (SDP, CDDP)
+    the moment its e_z has come half-way to its peak in the pull, whichever is later.
+
+    A slow pull (a 4 s ramp) shows nothing 0.3 s in: a target of 1 there teaches the network
+    that the hover is a pull. The pull's peak is taken from the recording's own e_z (TID
+    domain) inside the pull; a pull with no rise in e_z keeps the plain onset."""
+    t0 = onset_us(inter, isp, delay_s)
+    if isp not in ("sdp", "cddp") or not inter.pulls:
+        return t0
+    a, b = inter.pulls[1 if isp == "cddp" and len(inter.pulls) > 1 else 0]
+    inside = (rec.time_us >= a) & (rec.time_us <= b)
+    if not inside.any():
+        return t0
+    e_z = rec.x[inside, ALL_FEATURES.index("e_z")].astype(np.float64)
+    before = rec.x[(rec.time_us < a) & (rec.time_us >= a - 1e6), ALL_FEATURES.index("e_z")]
+    rise = e_z - (float(np.median(before)) if len(before) else 0.0)
+    peak = float(np.max(rise))
+    if not np.isfinite(peak) or peak <= 0.0:
+        return t0
+    half = rec.time_us[inside][int(np.argmax(rise >= 0.5 * peak))]
+    return max(t0, float(half))
+
+
 def targets(rec: Recording, isp: str, delay_s: float) -> NDArray[np.float32]:
-    """1 from the onset of each interaction of kind ``isp`` to its end, else 0."""
+    """1 from the evidence of each interaction of kind ``isp`` (:func:`evidence_us`) to its
+    end, else 0."""
     y = np.zeros(len(rec.time_us), np.float32)
     for it in rec.interactions:
         if it.kind == isp:
-            y[(rec.time_us >= onset_us(it, isp, delay_s)) & (rec.time_us <= it.end_us)] = 1.0
+            y[(rec.time_us >= evidence_us(rec, it, isp, delay_s)) & (rec.time_us <= it.end_us)] = 1.0
     return y
 
 
