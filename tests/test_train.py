@@ -44,6 +44,18 @@ def test_targets_start_when_the_profile_is_complete_and_end_at_the_let_go() -> N
     assert not targets(_rec("r", "sdp", (PULL,)), "cddp", 0.2).any()
 
 
+def test_a_slow_pulls_target_waits_for_its_e_z_to_come_half_way() -> None:
+    t = np.arange(1000) * 0.01
+    x = np.zeros((1000, len(ALL_FEATURES)), np.float32)
+    ramp = np.clip((t - 3.0) / 3.0, 0.0, 1.0) * (t <= 6.0)  # a 3 s ramp to 12 cm, let go at 6 s
+    x[:, ALL_FEATURES.index("e_z")] = 0.12 * ramp
+    slow = Interaction("sdp", 3e6, 6.2e6, ((3e6, 6e6),))
+    y = targets(_rec("r", "sdp", (slow,), x=x), "sdp", 0.3)
+    first = t[np.argmax(y > 0)]
+    assert 4.45 <= first <= 4.55  # half of the peak, 1.5 s in; not 0.3 s in
+    assert y[(t > 4.6) & (t <= 6.2)].all() and not y[t > 6.25].any()
+
+
 def test_the_split_keeps_each_recording_on_one_side_and_every_scenario_on_every_side() -> None:
     kinds = {(a, s) for a in ("x", "y") for s in ("sdp", "push")}
     recs = [_rec(f"{a}/{s}/s{i}", s, airframe=a) for a, s in sorted(kinds) for i in range(20)]
