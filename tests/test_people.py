@@ -152,3 +152,16 @@ def test_an_old_card_counts_as_trained_on_the_classic_family() -> None:
 
         evaluate_suite(str(ROOT / "models" / "cddp"), "holdout-family", base=BASE, test=HEXA, count=2,
                        family="classic", workers=1)
+
+
+def test_the_blind_judges_touches_are_simulated_unlabelled_and_its_pulls_labelled() -> None:
+    for part in ("blind-knock", "blind-push", "blind-brush", "blind-collision", "blind-steady"):
+        r = simulate(BASE, part, 7, duration_s=12.0)
+        assert not r.label.any() and not r.interactions
+        (ev,) = [e for e in r.events if e.kind == part]
+        assert 3.0 <= ev.t_start < ev.t_end <= 12.0
+        assert np.abs(r.truth.hand_force_ned).max() > 0.1  # it touched the drone
+    r = _pull("blind", 5)
+    (it,) = r.interactions  # type: ignore[attr-defined]
+    assert r.label.any() and it.person.habits.family == "blind"  # type: ignore[attr-defined]
+    assert r.truth.e_z.max() > 0.02  # type: ignore[attr-defined]

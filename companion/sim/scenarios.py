@@ -34,8 +34,8 @@ from numpy.typing import ArrayLike, NDArray
 from companion.errors import ScenarioError
 from companion.messages import Message
 from companion.profile import Profile
-from companion.sim.disturbances import DISTURBANCES, Event, Scene, add_disturbance, ambient
-from companion.sim.dynamics import Forcing, Truth, VehicleConfig, arm_length, simulate_vehicle
+from companion.sim.disturbances import DISTURBANCES, Event, Scene, add_disturbance, ambient, free_starts
+from companion.sim.dynamics import Contact, Forcing, Truth, VehicleConfig, arm_length, simulate_vehicle
 from companion.sim.people import (
     HandProfile,
     InteractionKind,
@@ -74,7 +74,14 @@ SCENARIOS: tuple[tuple[str, str], ...] = (
     ("knock", "short downward knocks on the payload, 4–15 N for 0.05–0.2 s"),
     ("brush", "someone brushing past: sideways force and a yaw torque, 0.5–2 s"),
     ("move", "the position reference moves at 0.1 m/s"),
+    ("blind-knock", "a knock of the blind judge (companion.sim.blind_people): hand, object, double"),
+    ("blind-push", "a push of the blind judge: a palm lifting, a hand moving it sideways, a shove"),
+    ("blind-brush", "a passer-by's sleeve or bag, from the blind judge"),
+    ("blind-collision", "a pole or a walker, from the blind judge"),
+    ("blind-steady", "a hand steadying the payload without pulling, from the blind judge"),
 )
+#: the blind judge's touches that must never release (scenario part -> its kind)
+TOUCHES: dict[str, str] = {f"blind-{k}": k for k in ("knock", "push", "brush", "collision", "steady")}
 _HOVER_BEFORE_S = 3.0
 _HOVER_AFTER_S = 3.0
 _BETWEEN_S = 3.0
@@ -319,6 +326,7 @@ def simulate(
     kind = next((p for p in parts if p in INTERACTIONS), None)
     interactions: list[Interaction] = []
     contacts = []
+    contacts_unlabelled: list[Contact] = []
     busy: list[tuple[float, float]] = []
     if kind is not None:
         hands = _hands(kind, count, seed, rate_hz, pcfg)
@@ -332,6 +340,13 @@ def simulate(
                 pulls=tuple((t0 + a, t0 + b) for a, b in hand.pulls), person=hand.person,
                 depth_m=hand.depth_m, yaw_amplitude_rad=hand.yaw_amplitude_rad))
             busy.append((t0, t0 + hand.duration_s))
+    for part in parts:
+        if part in TOUCHES:
+            touch = _touch(part, _rng(seed, f"touch:{part}"), rate_hz, duration_s, busy)
+            if touch is not None:
+                event, c = touch
+                contacts_unlabelled.append(replace(c, k0=c.k0 + warm, k1=c.k1 + warm))
+                scene.events.append(event)
     if ambient_air and not linear:
         ambient(scene, _rng(seed, "ambient"))
     for part in parts:
@@ -348,7 +363,7 @@ def simulate(
     trim -= trim.mean()
     forcing = Forcing(force_ned=scene.force_ned, torque_frd=scene.torque_frd, wind_ned=scene.wind_ned,
                       ref_ned=scene.ref_ned, ref_vel_ned=scene.ref_vel_ned, yaw_ref=yaw0,
-                      contacts=tuple(contacts), u_noise=u_noise)
+                      contacts=(*contacts, *contacts_unlabelled), u_noise=u_noise)
     truth = simulate_vehicle(profile, forcing, rate_hz=rate_hz, linear=linear, config=vcfg,
                              motor_trim=trim, discard=warm)
     if not all(np.all(np.isfinite(x)) for x in (truth.pos_ned, truth.vel_ned, truth.euler, truth.u,
@@ -394,6 +409,35 @@ def _hands(kind: InteractionKind, count: int, seed: int, rate_hz: float,
                               yaw_stiffness=person.yaw_stiffness, yaw_damping=person.yaw_damping,
                               force_scale=person.force_scale, shape=person.shape, habits=habits))
     return [hand_profile(p, kind, rate_hz, cfg) for p in people]
+
+
+def _touch(part: str, rng: np.random.Generator, rate_hz: float, duration_s: float,
+           busy: list[tuple[float, float]]) -> tuple[Event, Contact] | None:
+    """One of the blind judge's touches placed where nothing else is (None: no room)."""
+    from companion.sim import blind_people
+
+    b = blind_people.draw(np.random.default_rng(int(rng.integers(2**62))), TOUCHES[part], rate_hz)
+    placed = free_starts(rng, 1, (b.duration_s, b.duration_s), (_HOVER_BEFORE_S, duration_s - 1.0), busy)
+    if not placed:
+        return None
+    start, _ = placed[0]
+    k0 = round(start * rate_hz)
+    m = round(b.duration_s * rate_hz)
+    zeros = np.zeros(m)
+    if b.force_ned is not None:
+        c = Contact(k0=k0, k1=k0 + m, stiffness=0.0, damping=0.0, yaw_stiffness=0.0, yaw_damping=0.0,
+                    hand_ned=np.zeros((m, 3)), hand_vel_ned=np.zeros((m, 3)), hand_yaw=zeros,
+                    hand_yaw_rate=zeros.copy(), grip=np.ones(m),
+                    force_ned=np.asarray(b.force_ned, np.float64)[:m], torque_yaw=zeros.copy())
+    else:
+        assert b.hand_ned is not None and b.hand_vel_ned is not None and b.grip is not None
+        c = Contact(k0=k0, k1=k0 + m, stiffness=b.stiffness_n_m, damping=b.damping_n_s_m,
+                    yaw_stiffness=0.0, yaw_damping=0.0, hand_ned=np.asarray(b.hand_ned, np.float64)[:m],
+                    hand_vel_ned=np.asarray(b.hand_vel_ned, np.float64)[:m], hand_yaw=zeros,
+                    hand_yaw_rate=zeros.copy(), grip=np.asarray(b.grip, np.float64)[:m],
+                    pull_only=b.pull_only)
+    params = {k: float(v) for k, v in b.params.items() if isinstance(v, int | float)}
+    return Event(part, start, start + m / rate_hz, params), c
 
 
 def _place(rng: np.random.Generator, lengths: list[float], duration: float, scenario: str) -> list[float]:

@@ -94,7 +94,14 @@ class SuiteResult:
     roc: dict[str, list[tuple[float, Score]]] = field(default_factory=dict)
 
 
-def plan_suite(suite: str, isp: str, count: int) -> list[tuple[str, int, float | None, str]]:
+#: the blind judge's own touches, negatives of its holdout-family suite beside the base's
+_BLIND_NEG = ("blind-knock", "blind-push", "blind-brush", "blind-collision", "blind-steady")
+#: the holdout-family suite's scenarios last at least this long (a blind contact can last 7 s)
+HOLDOUT_MIN_S = 16.0
+
+
+def plan_suite(suite: str, isp: str, count: int,
+               family: str = "blind") -> list[tuple[str, int, float | None, str]]:
     """(scenario, seed, wind, airframe key) for every run of a suite; airframe key "base" or "test"."""
     if suite not in _SUITE_SEED:
         raise ValueError(f"unknown suite {suite!r}; expected one of {', '.join(SUITES)}")
@@ -116,7 +123,8 @@ def plan_suite(suite: str, isp: str, count: int) -> list[tuple[str, int, float |
     elif suite == "holdout-family":
         n_pos = count // 2
         pos = [isp]
-        neg = [*_BASE_NEG, "wind", "wind+knock", *(["sdp"] if isp == "cddp" else [])]
+        neg = [*_BASE_NEG, "wind", "wind+knock", *(["sdp"] if isp == "cddp" else []),
+               *(_BLIND_NEG if family == "blind" else ())]
     elif suite == "transfer":
         n_pos = count // 2
         pos, neg = [isp], list(_BASE_NEG)
@@ -266,7 +274,7 @@ def evaluate_suite(model_path: str, suite: str, *, base: Profile, test: Profile,
     model = _model(model_path)
     model.check_tid(base)
     isp = model.card.isp
-    runs = plan_suite(suite, isp, count)
+    runs = plan_suite(suite, isp, count, family)
     _check_unseen(model, [seed for _, seed, _, _ in runs])
     families = trained_families(model)
     if suite == "holdout-family":
@@ -276,6 +284,7 @@ def evaluate_suite(model_path: str, suite: str, *, base: Profile, test: Profile,
             raise ModelError(model.path, f"the model was trained on the {family!r} family "
                                          f"({', '.join(families)}): it cannot be held out")
         families = (family,)
+        duration_s = max(duration_s, HOLDOUT_MIN_S)
     with_paper = paper and isp == "sdp" and paper_available() is None
     variants = [True, False] if suite == "transfer" else [True]
     jobs = [EvalJob(model_path, test if key == "test" else base, base, s, seed, duration_s, wind, tr,
