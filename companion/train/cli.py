@@ -234,12 +234,12 @@ def _train_and_save(args: argparse.Namespace, cfg: Any, base: Any, frames: list[
     from companion.train.recipes import EVAL_SEED_START
 
     result = fit(cfg, train, val, quiet=args.quiet)
-    persistence = max(1, round(cfg.persistence_s * cfg.rate_hz))
-    threshold, table = _tune_threshold(cfg, result, val)
+    threshold, persistence_s, table = _tune_threshold(cfg, result, val)
     if not args.quiet:
-        rows = ", ".join(f"{t:g}: {d}/{n} found, {f} false" for t, d, n, f in table)
-        print(f"threshold on validation: {rows} → {threshold:g}", file=sys.stderr)
-    cfg = replace(cfg, threshold=threshold)
+        rows = ", ".join(f"{t:g} for {ps:g} s: {d}/{n} found, {f} false" for t, ps, d, n, f in table)
+        print(f"decision on validation: {rows} → P > {threshold:g} for {persistence_s:g} s", file=sys.stderr)
+    cfg = replace(cfg, threshold=threshold, persistence_s=persistence_s)
+    persistence = max(1, round(cfg.persistence_s * cfg.rate_hz))
     b_feature, b_threshold = fit_baseline(cfg.isp, train, persistence, cfg.grace_s)
     card = ModelCard(
         isp=cfg.isp, features=cfg.features, tid_rate_hz=1000.0, tid_base=base.name,
@@ -267,8 +267,8 @@ def _train_and_save(args: argparse.Namespace, cfg: Any, base: Any, frames: list[
             "train_seconds": round(result.seconds, 1), "history": result.history,
         },
         evaluation={"validation": result.validation.summary(),
-                    "threshold_on_validation": [{"threshold": t, "detected": d, "interactions": n, "false": f}
-                                                for t, d, n, f in table],
+                    "threshold_on_validation": [{"threshold": t, "persistence_s": ps, "detected": d,
+                                                 "interactions": n, "false": f} for t, ps, d, n, f in table],
                     "baseline": {"feature": b_feature, "threshold": b_threshold,
                                  "rule": f"{b_feature} > threshold for the persistence time; threshold: the "
                                          "highest recall with no false detection on the training split"}},
@@ -285,9 +285,16 @@ def _train_and_save(args: argparse.Namespace, cfg: Any, base: Any, frames: list[
     return 0
 
 
-def _tune_threshold(cfg: Any, result: Any, val: list[Any]) -> tuple[float, list[tuple[float, int, int, int]]]:
-    """The decision threshold from the validation split: the best ``detected − FALSE_COST × false``
-    of :data:`THRESHOLDS` (the paper's 0.5 first; ties keep the lower)."""
+#: the persistence times (s) the decision is chosen among on validation, beside the threshold:
+#: a knock is short, a pull is not
+PERSISTENCES_S = (0.05, 0.1, 0.2)
+
+
+def _tune_threshold(cfg: Any, result: Any,
+                    val: list[Any]) -> tuple[float, float, list[tuple[float, float, int, int, int]]]:
+    """The decision rule from the validation split (families used in training only): the best
+    ``detected − FALSE_COST × false`` over :data:`THRESHOLDS` × :data:`PERSISTENCES_S` (ties
+    keep the lower threshold, then the shorter persistence: the faster call)."""
     from companion.decision import Decision
     from companion.lstm import StreamingLstm
     from companion.train.fit import FALSE_COST, THRESHOLDS
@@ -298,20 +305,21 @@ def _tune_threshold(cfg: Any, result: Any, val: list[Any]) -> tuple[float, list[
     for rec in val:
         lstm.reset()
         probs.append(lstm.run((rec.features(cfg.features) - result.mean) / result.std))
-    persistence = max(1, round(cfg.persistence_s * cfg.rate_hz))
     table = []
-    best: float = THRESHOLDS[0]
+    best: tuple[float, float] = (THRESHOLDS[0], PERSISTENCES_S[0])
     best_key = -float("inf")
-    for thr in THRESHOLDS:
-        s = Score()
-        for rec, p in zip(val, probs, strict=True):
-            fired = Decision(thr, persistence).run(p)
-            s.add(score_recording(rec.name, rec.interactions, rec.time_us[fired], cfg.isp, cfg.grace_s))
-        table.append((thr, s.detected, s.interactions, s.false_detections))
-        key = s.detected - FALSE_COST * s.false_detections
-        if key > best_key:
-            best, best_key = thr, key
-    return best, table
+    for pers_s in PERSISTENCES_S:
+        persistence = max(1, round(pers_s * cfg.rate_hz))
+        for thr in THRESHOLDS:
+            s = Score()
+            for rec, p in zip(val, probs, strict=True):
+                fired = Decision(thr, persistence).run(p)
+                s.add(score_recording(rec.name, rec.interactions, rec.time_us[fired], cfg.isp, cfg.grace_s))
+            table.append((thr, pers_s, s.detected, s.interactions, s.false_detections))
+            key = s.detected - FALSE_COST * s.false_detections
+            if key > best_key:
+                best, best_key = (thr, pers_s), key
+    return best[0], best[1], table
 
 
 def _score_test(model: Any, test: list[Any], b_feature: str, b_threshold: float) -> dict[str, Any]:
