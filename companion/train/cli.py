@@ -51,6 +51,9 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
                         "of companion.sim.people but the blind judge; classic = the paper's people)")
     p.add_argument("--exclude-family", action="append", default=[],
                    help="leave a family of people out (for companion evaluate --suite holdout-family)")
+    p.add_argument("--features", default=None,
+                   help="the network's features, comma-separated (default: the ISP's recipe, "
+                        "e.g. e_z,acc_norm,tilt for SDP)")
     p.add_argument("--lstm", default="200,100", help="LSTM layer sizes (default 200,100)")
     p.add_argument("--dense", type=int, default=50)
     p.add_argument("--dropout", type=float, default=0.2)
@@ -154,7 +157,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from companion.model import Architecture
     from companion.profile import load_profile
     from companion.train import recipes
-    from companion.train.data import SimJob, real_flights, simulate_recordings, split
+    from companion.train.data import ALL_FEATURES, SimJob, real_flights, simulate_recordings, split
     from companion.train.fit import TrainConfig
 
     t0 = time.monotonic()
@@ -171,7 +174,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
         paths = args.airframe or [args.base, str(REPO / "airframes" / "f550-hexa.yaml")]
         frames = [load_profile(a) for a in paths]
         arch = Architecture(sizes, args.dense, args.dropout)
-        cfg = TrainConfig(isp=args.isp, features=recipes.FEATURES[args.isp], architecture=arch,
+        feats = recipes.FEATURES[args.isp] if not args.features else tuple(
+            f.strip() for f in args.features.split(",") if f.strip())
+        bad = [f for f in feats if f not in ALL_FEATURES]
+        if bad or not feats:
+            print(f"error: --features {args.features!r}: expected names from {', '.join(ALL_FEATURES)}",
+                  file=sys.stderr)
+            return 2
+        cfg = TrainConfig(isp=args.isp, features=feats, architecture=arch,
                           optimizer=args.optimizer, max_epochs=args.epochs, patience=args.patience,
                           min_epochs=min(args.min_epochs, args.epochs), lr=args.lr, lr_decay=0.95,
                           threads=max(0, args.threads),
