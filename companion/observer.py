@@ -1,0 +1,104 @@
+"""The pull force, observed: newtons from the altitude error, the same quantity on every airframe.
+
+A person's force and the error it causes are tied by the altitude loop (paper §3, eq. 13):
+``F(s) = Z(s) / (T_p s + 1) · e_z(s)`` (:func:`~companion.loopmodel.impedance`; F downward
+positive, e_z positive below the target). On the TID's e_z — the base's response to the same
+force — the base's loop gives that force back in newtons, whichever airframe flew it. The
+inverse is improper (``m s²``: a force shows first in the acceleration), so it is rolled off by a
+third-order low-pass at :data:`CUTOFF_HZ`; at s = 0 it is the loop's static stiffness
+``K_eq·M·K_c`` (10.6 N/m on the base), at high frequency the low-pass's roll-off.
+
+Why: e_z is the force smeared by the loop. A knock of 10 N for 50 ms and a pull of 2 N for
+0.3 s both dip the base by 5 cm; in the observed force one is a tall spike and the other a
+plateau. :class:`SustainedForce` is the physical rule "a pull is at least ``force_n``
+downward for at least ``hold_s``".
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import signal
+
+from companion.loopmodel import impedance
+from companion.profile import Profile
+
+Array = NDArray[np.float64]
+
+__all__ = ["CUTOFF_HZ", "ForceObserver", "SustainedForce"]
+
+CUTOFF_HZ = 4.0
+"""The observer's roll-off (third order): above the loops' bandwidth, below the rotor noise."""
+
+
+@dataclass
+class ForceObserver:
+    """The external vertical force (N, down positive) from the TID's e_z, streaming.
+
+    ``profile``: the airframe whose loop turns e_z into force (the base, for TID e_z). NaN
+    samples give NaN and restart the filter at the next finite sample (a gap in telemetry).
+    """
+
+    profile: Profile
+    rate_hz: float = 1000.0
+    cutoff_hz: float = CUTOFF_HZ
+    _zi: Array | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        loop = self.profile.loops.altitude
+        controller = loop.controller_polys() if not loop.is_pd else None
+        num, den = impedance(loop.K_c, loop.K_d, loop.K_eq, loop.T_p, self.profile.mass_kg, T_1=loop.T_1,
+                             tau=loop.tau, controller=controller)
+        w = 2.0 * math.pi * self.cutoff_hz
+        roll = np.polymul(np.polymul([1.0 / w, 1.0], [1.0 / w, 1.0]), [1.0 / w, 1.0])
+        self.b, self.a = signal.bilinear(num, np.polymul(den, roll), fs=self.rate_hz)
+        self.static_n_per_m = float(np.polyval(num, 0.0) / np.polyval(den, 0.0))
+
+    def reset(self) -> None:
+        self._zi = None
+
+    def run(self, e_z: Array) -> Array:
+        """F for each sample of ``e_z`` (m), continuing from the previous call."""
+        e = np.asarray(e_z, dtype=np.float64)
+        out = np.full(e.shape, np.nan)
+        finite = np.isfinite(e)
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
+        for k, (a, b) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
+            if self._zi is None or k > 0 or a > 0:
+                # start at rest at the run's first value: its static force, no transient
+                self._zi = signal.lfilter_zi(self.b, self.a) * e[a]
+            out[a:b], self._zi = signal.lfilter(self.b, self.a, e[a:b], zi=self._zi)
+        if len(e) and not finite[-1]:
+            self._zi = None
+        return out
+
+
+@dataclass
+class SustainedForce:
+    """Fires when the observed force has stayed at or above ``force_n`` for ``hold_s`` (once per
+    run above); streaming over arrays of (time µs, force N)."""
+
+    force_n: float
+    hold_s: float
+    _since_us: float | None = field(default=None, init=False)
+    _fired: bool = field(default=False, init=False)
+
+    def reset(self) -> None:
+        self._since_us, self._fired = None, False
+
+    def run(self, time_us: Array, force: Array) -> list[float]:
+        out: list[float] = []
+        need = self.hold_s * 1e6
+        for t, f in zip(np.asarray(time_us).tolist(), np.asarray(force).tolist(), strict=True):
+            if f >= self.force_n:  # NaN compares false: a gap ends a run
+                if self._since_us is None:
+                    self._since_us = t
+                if not self._fired and t - self._since_us >= need:
+                    out.append(t)
+                    self._fired = True
+            else:
+                self._since_us, self._fired = None, False
+        return out
