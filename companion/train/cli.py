@@ -502,7 +502,8 @@ def _print(r: Any) -> None:
             for k, d, e, q in cols))
     for k, pts in (getattr(r, "roc", None) or {}).items():
         if pts and pts[0][1].interactions + pts[0][1].negatives:
-            unit = "P >" if k == "model" else ("e_z > (m)" if r.suite != "syt" else "|yaw| > (rad)")
+            unit = ("P >" if k == "model" else "F >= (N)" if k.startswith("observer")
+                    else "e_z > (m)" if r.suite != "syt" else "|yaw| > (rad)")
             print(f"ROC {k} ({unit}: found/interactions, false detections per 100 negatives): " + "; ".join(
                 f"{v:g}: {sc.detected}/{sc.interactions}, "
                 f"{100.0 * sc.false_detections / max(sc.negatives, 1):.0f}" for v, sc in pts))

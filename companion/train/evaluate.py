@@ -43,6 +43,7 @@ from companion.detector import Detector, Segment, Steps
 from companion.errors import ModelError
 from companion.messages import Received
 from companion.model import Model, load_model
+from companion.observer import ForceObserver, SustainedForce
 from companion.pipeline import FeaturePipeline
 from companion.profile import Profile
 from companion.train.data import Interaction, Recording, real_flights
@@ -180,6 +181,10 @@ PAPER_WARM_S = 2.0
 ROC_P: tuple[float, ...] = (0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99)
 ROC_E_Z_M: tuple[float, ...] = (0.02, 0.03, 0.05, 0.08, 0.12, 0.16)
 ROC_YAW_RAD: tuple[float, ...] = (0.05, 0.1, 0.15, 0.2, 0.3)
+#: the observed force's rule (:mod:`companion.observer`, SDP/CDDP): newtons, each held for
+#: every one of ROC_HOLD_S
+ROC_FORCE_N: tuple[float, ...] = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0)
+ROC_HOLD_S: tuple[float, ...] = (0.3, 0.6)
 
 JobResult = tuple[str, tuple[Interaction, ...], list[float], list[float], list[float] | None,
                   dict[str, list[list[float]]]]
@@ -209,9 +214,13 @@ def run_job(job: EvalJob) -> JobResult:
         paper, paper_fired = PaperDetector(_paper()), []
     paper_t0: float | None = None
     det.trace = []
+    observer = None if is_yaw else ForceObserver(job.base)
+    forces: list[tuple[np.ndarray[Any, Any], np.ndarray[Any, Any]]] = []
     for batches in pipe.stream(Received(1, 1, m) for _, m in r.messages):
         for batch in batches:
             fired.extend(d.time_us for d in det.push(batch))
+            if observer is not None:
+                forces.append((batch.time_us, observer.run(batch.tid["e_z"])))
             if paper is not None and paper_fired is not None:
                 v = batch.tid
                 got, _ = paper.push(batch.time_us, v["e_z"], v["xacc"], v["yacc"], v["zacc"], v["roll"],
@@ -245,6 +254,11 @@ def run_job(job: EvalJob) -> JobResult:
                 t, x = np.concatenate(ts), np.concatenate(xs)
                 at.extend(t[threshold_fired(x, thr, model.card.persistence_steps)].tolist())
             roc["threshold"].append(at)
+    if forces:
+        t_f = np.concatenate([t for t, _ in forces])
+        f_n = np.concatenate([f for _, f in forces])
+        for hold in ROC_HOLD_S:
+            roc[f"observer {hold:g} s"] = [SustainedForce(fn, hold).run(t_f, f_n) for fn in ROC_FORCE_N]
     d = r.describe()
     inter = tuple(Interaction(e["kind"], e["start_ms"] * 1000.0, e["end_ms"] * 1000.0,
                               tuple((a * 1000.0, c * 1000.0) for a, c in e["pulls_ms"]))
@@ -307,7 +321,10 @@ def evaluate_suite(model_path: str, suite: str, *, base: Profile, test: Profile,
                 outs.append(o)
                 if progress:
                     progress(i + 1, len(jobs))
-    points = {"model": ROC_P, "threshold": ROC_YAW_RAD if isp == "syt" else ROC_E_Z_M}
+    points: dict[str, tuple[float, ...]] = {"model": ROC_P,
+                                            "threshold": ROC_YAW_RAD if isp == "syt" else ROC_E_Z_M}
+    if isp != "syt":
+        points.update({f"observer {hold:g} s": ROC_FORCE_N for hold in ROC_HOLD_S})
     for res in results.values():
         res.roc = {k: [(v, Score()) for v in vs] for k, vs in points.items()}
     for j, (name, inter, fired, bfired, pfired, roc) in zip(jobs, outs, strict=True):
