@@ -15,6 +15,10 @@ never perfectly balanced).
 The references come from POSITION_TARGET_LOCAL_NED where the autopilot streams it, else from
 :class:`HoverLatch`, which declares hover once speed and tilt have stayed inside the profile's
 limits for the settle time and latches the mean altitude, yaw and yaw output of that window.
+A streamed altitude target more than :data:`TARGET_TRUST_M` from the vehicle is not the
+hover's reference: ArduCopter, after a GUIDED take-off with no further target, streams its
+target as (0, 0, 0) with the position marked valid (measured on ArduCopter SITL: e_z read
+−4.9 m and nothing was ever detected); the latched hover altitude is used there instead.
 """
 
 from __future__ import annotations
@@ -32,6 +36,10 @@ from companion.profile import Motors, Safety
 from companion.resample import AlignedBatch
 
 Array = NDArray[np.float64]
+
+TARGET_TRUST_M = 2.0
+"""A streamed altitude target farther than this from the vehicle is ignored (no person draws a
+hovering drone 2 m from its target; a stale or placeholder target does)."""
 
 PHYSICAL = ("e_z", "acc_norm", "tilt", "roll", "pitch", "yaw", "xacc", "yacc", "zacc", "yaw_out")
 DERIVATIVES = ("e_z_rate", "e_z_acc", "roll_rate", "pitch_rate", "yaw_rate")
@@ -81,7 +89,8 @@ def compute(batch: AlignedBatch, refs: References, motors: Motors,
             out["tilt"] = eta
     if "e_z" in want:
         target_z = f["target_z"]
-        out["e_z"] = f["z"] - np.where(np.isfinite(target_z), target_z, refs.z_ned)
+        trusted = np.isfinite(target_z) & (np.abs(f["z"] - target_z) <= TARGET_TRUST_M)
+        out["e_z"] = f["z"] - np.where(trusted, target_z, refs.z_ned)
     if "e_z_rate" in want:
         target_vz = f["target_vz"]
         out["e_z_rate"] = f["vz"] - np.where(np.isfinite(target_vz), target_vz, 0.0)

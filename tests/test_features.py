@@ -97,6 +97,14 @@ def test_target_overrides_latched_reference() -> None:
     assert np.allclose(f["e_z_rate"], 0.2)
 
 
+def test_a_placeholder_target_far_from_the_vehicle_is_not_the_reference() -> None:
+    # ArduCopter after a GUIDED take-off: the target (0, 0, 0) marked valid, the drone hovering 5 m up
+    f = compute(batch(z=-4.9, target_z=0.0), References(z_ned=-5.0, yaw=0.0, yaw_out=0.0), BASE.motors)
+    assert np.allclose(f["e_z"], 0.1)  # from the latched hover, not −4.9 m
+    f = compute(batch(z=-4.9, target_z=-5.1), References(z_ned=-5.0, yaw=0.0, yaw_out=0.0), BASE.motors)
+    assert np.allclose(f["e_z"], 0.2)  # a real target nearby still wins
+
+
 def test_yaw_output_follows_spin_directions() -> None:
     b = batch(servo1=1600.0, servo4=1600.0, servo2=1400.0, servo3=1400.0)
     # QDrone: (m1 + m4) − (m2 + m3) with m = (pwm − 1000)/1000
