@@ -57,12 +57,16 @@ from companion.detector import Steps  # noqa: E402
 from companion.errors import ModelError  # noqa: E402
 from companion.interaction import DetectionPath, Finding  # noqa: E402
 from companion.model import Model, load_model  # noqa: E402
+from companion.observer import ForceObserver, SustainedForce  # noqa: E402
 from companion.pipeline import FeatureBatch  # noqa: E402
 from companion.profile import Profile, load_profile  # noqa: E402
 from companion.replay import replay  # noqa: E402
 from companion.tlog import read_tlog  # noqa: E402
 from companion.train.data import Interaction  # noqa: E402
 from companion.train.fit import threshold_fired  # noqa: E402
+
+#: the observed force's rules scored beside the model (companion.observer): (N, s held)
+OBSERVER_RULES = {"force >= 1.5 N for 0.3 s": (1.5, 0.3), "force >= 1 N for 0.6 s": (1.0, 0.6)}
 from companion.train.scoring import DEFAULT_GRACE_S, LENGTHS, Score, score_recording  # noqa: E402
 
 Accel = Callable[[float], float]  # seconds from the contact → m/s² (SIM_SHOVE_<axis>)
@@ -527,6 +531,9 @@ def detect(tlog: Path, truth: dict[str, Any], air: Profile, base: Profile, model
     if paper is not None:
         fired["paper"] = paper_fired
     t_us = np.concatenate([k[0] for k in kept])
+    force = ForceObserver(base).run(np.concatenate([k[2] for k in kept]))
+    for label, (f_n, hold_s) in OBSERVER_RULES.items():
+        fired[label] = SustainedForce(f_n, hold_s).run(t_us, force)
     phys = np.concatenate([k[1] for k in kept])
     tid = np.concatenate([k[2] for k in kept])
     if truth["start_ms"] is not None:
@@ -589,7 +596,8 @@ def score(args: argparse.Namespace) -> int:
         paper_weights = papernet.PaperWeights.load(papernet.PAPER_NETWORK_DIR)
     except (ImportError, ModelError) as exc:
         print(f"note: the paper's network does not run here: {exc}", file=sys.stderr)
-    labels = {"model": f"model {Path(args.model).name}", **{k: k for k in thresholds}}
+    labels = {"model": f"model {Path(args.model).name}", **{k: k for k in thresholds},
+              **{k: k for k in OBSERVER_RULES}}
     if paper_weights is not None:
         labels["paper"] = "paper network"
     tlogs = sorted(p for p in folder.glob("*.tlog") if p.with_suffix(".json").is_file())
