@@ -531,7 +531,7 @@ def detect(tlog: Path, truth: dict[str, Any], air: Profile, base: Profile, model
     if paper is not None:
         fired["paper"] = paper_fired
     t_us = np.concatenate([k[0] for k in kept])
-    force = ForceObserver(base).run(np.concatenate([k[2] for k in kept]))
+    force = ForceObserver.for_profile(base).run(np.concatenate([k[2] for k in kept]))
     for label, (f_n, hold_s) in OBSERVER_RULES.items():
         fired[label] = SustainedForce(f_n, hold_s).run(t_us, force)
     phys = np.concatenate([k[1] for k in kept])

@@ -25,11 +25,12 @@ from numpy.typing import NDArray
 from companion.decision import Decision
 from companion.lstm import Runtime, StreamingLstm
 from companion.model import Model
+from companion.observer import ForceObserver, SustainedForce
 from companion.pipeline import FeatureBatch
 
 Array = NDArray[np.float64]
 
-__all__ = ["Detection", "Detector", "Segment", "Steps"]
+__all__ = ["SAME_PULL_S", "Detection", "Detector", "Segment", "Steps", "merge_calls"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,6 +125,28 @@ class Detection:
 
     time_us: float
     p: float
+    #: what called it: "network" (P held over the threshold) or "force" (the observed force's rule)
+    by: str = "network"
+
+
+#: one pull, one call: with the force rule, a detection within this long after the last is the
+#: same pull
+SAME_PULL_S = 2.0
+
+
+def merge_calls(found: list[Detection], last: tuple[str, float] | None = None
+                ) -> tuple[list[Detection], tuple[str, float] | None]:
+    """The network's and the force rule's detections in time order, one call per pull: a call
+    within :data:`SAME_PULL_S` after the last one kept is dropped (the other half, or the force
+    rule again as the force wavers on one pull). ``last`` carries (by, time) of the last call
+    kept from one batch to the next."""
+    out = []
+    for d in sorted(found, key=lambda d: d.time_us):
+        if last is not None and d.time_us - last[1] <= SAME_PULL_S * 1e6:
+            continue  # this pull is already called
+        last = (d.by, d.time_us)
+        out.append(d)
+    return out, last
 
 
 class Detector:
@@ -146,6 +169,13 @@ class Detector:
                                  max(1, round(pers * c.rate_hz)))
         self.last_p = float("nan")
         self.last_time_us = float("nan")
+        rule = c.force_rule
+        self.force: tuple[ForceObserver, SustainedForce] | None = None
+        if rule is not None:
+            self._e_z = c.features.index("e_z")
+            self.force = (ForceObserver(rule.loop, rule.mass_kg, c.rate_hz),
+                          SustainedForce(rule.force_n, rule.hold_s))
+        self._last_by: tuple[str, float] | None = None
         #: set to a list to record (step times, P) of every segment (plots, analysis)
         self.trace: list[tuple[Array, Array]] | None = None
 
@@ -155,6 +185,10 @@ class Detector:
         self.lstm.reset()
         self.decision.reset()
         self.last_p = float("nan")
+        self._last_by = None
+        if self.force is not None:
+            self.force[0].reset()
+            self.force[1].reset()
 
     def push(self, batch: FeatureBatch) -> list[Detection]:
         out: list[Detection] = []
@@ -167,6 +201,9 @@ class Detector:
         if seg.start:
             self.lstm.reset()
             self.decision.reset()
+            if self.force is not None:
+                self.force[0].reset()
+                self.force[1].reset()
         p: Array = self.lstm.run((seg.x - self._mean) * self._inv_std).astype(np.float64)
         return p
 
@@ -176,4 +213,13 @@ class Detector:
             self.trace.append((seg.time_us, p))
         self.last_p = float(p[-1])
         self.last_time_us = float(seg.time_us[-1])
-        return [Detection(float(seg.time_us[i]), float(p[i])) for i in self.decision.run(p)]
+        found = [Detection(float(seg.time_us[i]), float(p[i])) for i in self.decision.run(p)]
+        if self.force is None:
+            return found
+        observer, rule = self.force
+        at = rule.run(seg.time_us, observer.run(seg.x[:, self._e_z]))
+        idx = np.searchsorted(seg.time_us, at)
+        found += [Detection(float(t), float(p[min(i, len(p) - 1)]), "force")
+                  for t, i in zip(at, idx, strict=True)]
+        out, self._last_by = merge_calls(found, self._last_by)
+        return out

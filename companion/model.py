@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 
 from companion.errors import ModelError
 from companion.lstm import LayerWeights, NetworkWeights
-from companion.profile import Profile
+from companion.profile import Loop, Profile
 from companion.tid import FEATURES, TidTransform, Variant
 
 __all__ = [
@@ -48,6 +48,7 @@ __all__ = [
     "ISPS",
     "WEIGHTS_FILE",
     "Architecture",
+    "ForceRule",
     "Model",
     "ModelCard",
     "load_model",
@@ -75,6 +76,24 @@ class Architecture:
 
 
 @dataclass(frozen=True, slots=True)
+class ForceRule:
+    """The decision's physical half (:mod:`companion.observer`): a pull is also called when the
+    force observed through the base's altitude ``loop`` (a PD loop, a vehicle of ``mass_kg``) has
+    stayed at or above ``force_n`` newtons downward for ``hold_s``."""
+
+    force_n: float
+    hold_s: float
+    loop: Loop
+    mass_kg: float
+
+    def to_json(self) -> dict[str, Any]:
+        lp = self.loop
+        return {"force_n": self.force_n, "hold_s": self.hold_s, "mass_kg": self.mass_kg,
+                "loop": {"K_c": lp.K_c, "K_d": lp.K_d, "K_eq": lp.K_eq, "T_p": lp.T_p, "T_1": lp.T_1,
+                         "tau": lp.tau}}
+
+
+@dataclass(frozen=True, slots=True)
 class ModelCard:
     """Everything ``model.json`` holds (see the module docstring)."""
 
@@ -93,6 +112,8 @@ class ModelCard:
     weights_sha256: str
     training: dict[str, Any] = field(default_factory=dict)
     evaluation: dict[str, Any] = field(default_factory=dict)
+    #: the observed force's rule OR'd with the network's decision (None: the network alone)
+    force_rule: ForceRule | None = None
 
     @property
     def decimation(self) -> int:
@@ -106,6 +127,9 @@ class ModelCard:
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
+        decision: dict[str, Any] = {"threshold": self.threshold, "persistence_s": self.persistence_s}
+        if self.force_rule is not None:
+            decision["force"] = self.force_rule.to_json()
         arch = d.pop("architecture")
         arch["lstm"] = list(arch["lstm"])
         return {
@@ -118,7 +142,7 @@ class ModelCard:
             "rate_hz": self.rate_hz,
             "architecture": arch,
             "normalisation": {"mean": list(self.mean), "std": list(self.std)},
-            "decision": {"threshold": self.threshold, "persistence_s": self.persistence_s},
+            "decision": decision,
             "weights": {"file": WEIGHTS_FILE, "sha256": self.weights_sha256},
             "training": self.training,
             "evaluation": self.evaluation,
@@ -406,9 +430,25 @@ def _parse_card(path: Path, raw: object) -> ModelCard:
     std = _vector(r, norm["std"], "normalisation.std", len(feats))
     if any(s <= 0.0 for s in std):
         raise r.fail("normalisation.std", "expected positive values")
-    dec = r.obj(top["decision"], "decision", {"threshold", "persistence_s"})
+    dec = r.obj(top["decision"], "decision", {"threshold", "persistence_s"}, {"force"})
     threshold = r.num(dec["threshold"], "decision.threshold", 1e-6, 1.0 - 1e-6)
     persistence = r.num(dec["persistence_s"], "decision.persistence_s", 0.0, 10.0)
+    force_rule = None
+    if "force" in dec:
+        if "e_z" not in feats:
+            raise r.fail("decision.force", "the observed force's rule reads e_z, which this model's "
+                                           "features do not include")
+        fr = r.obj(dec["force"], "decision.force", {"force_n", "hold_s", "mass_kg", "loop"})
+        lp = r.obj(fr["loop"], "decision.force.loop", {"K_c", "K_d", "K_eq", "T_p", "T_1", "tau"})
+        loop = Loop(K_c=r.num(lp["K_c"], "decision.force.loop.K_c", 1e-9, 1e9),
+                    K_d=r.num(lp["K_d"], "decision.force.loop.K_d", 0.0, 1e9),
+                    K_eq=r.num(lp["K_eq"], "decision.force.loop.K_eq", 1e-9, 1e9),
+                    T_p=r.num(lp["T_p"], "decision.force.loop.T_p", 0.0, 10.0),
+                    T_1=r.num(lp["T_1"], "decision.force.loop.T_1", 1e-6, 1e6),
+                    tau=r.num(lp["tau"], "decision.force.loop.tau", 0.0, 1.0), inertia=1.0, assumed=False)
+        force_rule = ForceRule(force_n=r.num(fr["force_n"], "decision.force.force_n", 0.01, 1000.0),
+                               hold_s=r.num(fr["hold_s"], "decision.force.hold_s", 0.01, 10.0), loop=loop,
+                               mass_kg=r.num(fr["mass_kg"], "decision.force.mass_kg", 0.01, 1000.0))
     w = r.obj(top["weights"], "weights", {"file", "sha256"})
     if w["file"] != WEIGHTS_FILE:
         raise r.fail("weights.file", f"{w['file']!r}; expected {WEIGHTS_FILE!r}")
@@ -420,7 +460,7 @@ def _parse_card(path: Path, raw: object) -> ModelCard:
         tid_hash=r.hexhash(tid["hash"], "tid.hash"), tid_variants=dict(variants), rate_hz=rate,
         architecture=arch, mean=mean, std=std, threshold=threshold, persistence_s=persistence,
         weights_sha256=r.hexhash(w["sha256"], "weights.sha256"), training=top["training"],
-        evaluation=top["evaluation"])
+        evaluation=top["evaluation"], force_rule=force_rule)
 
 
 def _vector(r: _Card, v: object, key: str, n: int) -> tuple[float, ...]:

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from scipy import signal
 
 from companion.loopmodel import impedance
-from companion.profile import Profile
+from companion.profile import Loop, Profile
 
 Array = NDArray[np.float64]
 
@@ -34,28 +34,31 @@ CUTOFF_HZ = 4.0
 """The observer's roll-off (third order): above the loops' bandwidth, below the rotor noise."""
 
 
-@dataclass
 class ForceObserver:
-    """The external vertical force (N, down positive) from the TID's e_z, streaming.
+    """The external vertical force (N, down positive) from e_z through one altitude ``loop`` of a
+    vehicle of ``mass_kg``, streaming at ``rate_hz`` (the TID's 1 kHz or the detector's steps).
 
-    ``profile``: the airframe whose loop turns e_z into force (the base, for TID e_z). NaN
-    samples give NaN and restart the filter at the next finite sample (a gap in telemetry).
+    NaN samples give NaN and restart the filter at the next finite sample (a gap in telemetry).
+    :meth:`for_profile` takes the loop and mass of a profile (the base, for TID e_z).
     """
 
-    profile: Profile
-    rate_hz: float = 1000.0
-    cutoff_hz: float = CUTOFF_HZ
-    _zi: Array | None = field(default=None, init=False, repr=False)
-
-    def __post_init__(self) -> None:
-        loop = self.profile.loops.altitude
+    def __init__(self, loop: Loop, mass_kg: float, rate_hz: float = 1000.0,
+                 cutoff_hz: float = CUTOFF_HZ) -> None:
+        if not (math.isfinite(rate_hz) and rate_hz > 2.0 * cutoff_hz > 0.0):
+            raise ValueError(f"rate_hz={rate_hz!r}: expected more than twice the cut-off {cutoff_hz:g} Hz")
         controller = loop.controller_polys() if not loop.is_pd else None
-        num, den = impedance(loop.K_c, loop.K_d, loop.K_eq, loop.T_p, self.profile.mass_kg, T_1=loop.T_1,
-                             tau=loop.tau, controller=controller)
-        w = 2.0 * math.pi * self.cutoff_hz
+        num, den = impedance(loop.K_c, loop.K_d, loop.K_eq, loop.T_p, mass_kg, T_1=loop.T_1, tau=loop.tau,
+                             controller=controller)
+        w = 2.0 * math.pi * cutoff_hz
         roll = np.polymul(np.polymul([1.0 / w, 1.0], [1.0 / w, 1.0]), [1.0 / w, 1.0])
-        self.b, self.a = signal.bilinear(num, np.polymul(den, roll), fs=self.rate_hz)
+        self.rate_hz = rate_hz
+        self.b, self.a = signal.bilinear(num, np.polymul(den, roll), fs=rate_hz)
         self.static_n_per_m = float(np.polyval(num, 0.0) / np.polyval(den, 0.0))
+        self._zi: Array | None = None
+
+    @classmethod
+    def for_profile(cls, profile: Profile, rate_hz: float = 1000.0) -> ForceObserver:
+        return cls(profile.loops.altitude, profile.mass_kg, rate_hz)
 
     def reset(self) -> None:
         self._zi = None

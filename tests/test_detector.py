@@ -134,3 +134,71 @@ def test_overrides_of_the_decision_rule_take_effect(tmp_path: Path) -> None:
     assert Detector(model).decision.persistence == 5  # 50 ms at 100 Hz
     d = Detector(model, threshold=0.9, persistence_s=0.2)
     assert d.decision.threshold == 0.9 and d.decision.persistence == 20
+
+
+def _force_model(tmp_path: Path, force_n: float = 1.0, hold_s: float = 0.3):  # type: ignore[no-untyped-def]
+    from dataclasses import replace
+
+    from companion.model import ForceRule, load_model
+
+    net = _net(3, Architecture((4,), 2, 0.0))
+    m = _model(tmp_path, net, ("e_z", "acc_norm", "tilt"))
+    rule = ForceRule(force_n=force_n, hold_s=hold_s, loop=BASE.loops.altitude, mass_kg=BASE.mass_kg)
+    # the network never calls anything: P > 0.999999 is out of its reach here
+    save_model(m.path, replace(m.card, force_rule=rule, threshold=1 - 1e-6), m.weights)
+    return load_model(m.path)
+
+
+def _e_z_run(e_z: np.ndarray) -> list[FeatureBatch]:
+    n = len(e_z)
+    t = 1e6 + np.arange(n) * 1000.0
+    z = np.zeros(n)
+    return [FeatureBatch(t[a:a + 50], {}, {"e_z": e_z[a:a + 50], "acc_norm": z[a:a + 50],
+                                           "tilt": z[a:a + 50]}, a == 0) for a in range(0, n, 50)]
+
+
+def test_the_force_rule_calls_a_sustained_pull_once_and_never_a_knock(tmp_path: Path) -> None:
+    model = _force_model(tmp_path)
+    assert model.card.force_rule is not None and model.card.force_rule.force_n == 1.0  # read back
+    t = np.arange(8000) / 1000.0
+    # a 2 N pull held 1.5 s on the base's static stiffness (10.6 N/m): e_z ≈ 19 cm
+    pull = 0.19 * np.clip((t - 2.0) / 0.3, 0, 1) * np.clip((3.8 - t) / 0.3, 0, 1)
+    det = Detector(model)
+    calls = [d for b in _e_z_run(pull) for d in det.push(b)]
+    assert [d.by for d in calls] == ["force"]
+    assert 2.3e6 <= calls[0].time_us - 1e6 <= 2.9e6  # 0.3 s of force, after the observer's lag
+    # a knock's dip: the same depth, over in 0.3 s (the loop's impulse response): no call
+    knock = 0.19 * np.exp(-(((t - 2.2) / 0.08) ** 2))
+    det = Detector(model)
+    assert [d for b in _e_z_run(knock) for d in det.push(b)] == []
+
+
+def test_one_pull_is_called_once_by_either_half() -> None:
+    from companion.detector import Detection, merge_calls
+
+    calls = [Detection(1.0e6, 0.99), Detection(1.4e6, 0.3, "force"), Detection(5.0e6, 0.2, "force")]
+    kept, last = merge_calls(calls)
+    assert [(d.time_us, d.by) for d in kept] == [(1.0e6, "network"), (5.0e6, "force")]
+    # carried over to the next batch: the network's call 1 s after the force's is the same pull
+    kept, _ = merge_calls([Detection(6.0e6, 0.99)], last)
+    assert kept == []
+
+
+def test_a_malformed_force_rule_is_refused_by_name(tmp_path: Path) -> None:
+    import json
+
+    from companion.errors import ModelError
+    from companion.model import load_model
+
+    model = _force_model(tmp_path)
+    card_file = Path(model.path) / "model.json"
+    card = json.loads(card_file.read_text())
+    card["decision"]["force"]["hold_s"] = -1
+    card_file.write_text(json.dumps(card))
+    with pytest.raises(ModelError, match=r"decision\.force\.hold_s"):
+        load_model(model.path)
+    card["decision"]["force"]["hold_s"] = 0.3
+    del card["decision"]["force"]["loop"]["K_c"]
+    card_file.write_text(json.dumps(card))
+    with pytest.raises(ModelError, match="K_c"):
+        load_model(model.path)

@@ -17,7 +17,7 @@ BASE = load_profile(ROOT / "airframes" / "qdrone-base.yaml")
 
 
 def test_at_s_0_it_is_the_loops_static_stiffness_and_it_rolls_off_above() -> None:
-    obs = ForceObserver(BASE)
+    obs = ForceObserver.for_profile(BASE)
     loop = BASE.loops.altitude
     assert np.isclose(obs.static_n_per_m, loop.K_eq * BASE.mass_kg * loop.K_c)  # 10.6 N/m
     _, h = signal.freqz(obs.b, obs.a, worN=[0.0, 2 * np.pi * 200.0 / 1000.0])
@@ -31,7 +31,7 @@ def test_at_s_0_it_is_the_loops_static_stiffness_and_it_rolls_off_above() -> Non
 def test_it_gives_back_the_force_a_person_applied_on_the_base() -> None:
     push = lambda t: -2.0 * np.clip((t - 2.0) / 0.3, 0, 1) * np.clip((4.0 - t) / 0.3, 0, 1)  # noqa: E731
     r = simulate(BASE, "hover", 1, duration_s=8.0, ambient_air=False, force_z=push)
-    f = ForceObserver(BASE).run(r.truth.e_z)
+    f = ForceObserver.for_profile(BASE).run(r.truth.e_z)
     t = np.arange(len(f)) / 1000.0
     plateau = (t > 2.8) & (t < 3.65)
     assert np.allclose(f[plateau], 2.0, atol=0.1)  # 2 N down, in newtons
@@ -39,7 +39,7 @@ def test_it_gives_back_the_force_a_person_applied_on_the_base() -> None:
 
 
 def test_a_knock_is_a_spike_and_a_pull_a_plateau() -> None:
-    obs = ForceObserver(BASE)
+    obs = ForceObserver.for_profile(BASE)
     knock = simulate(BASE, "knock", 3, duration_s=10.0, ambient_air=False)
     pull = simulate(BASE, "sdp", 3, duration_s=10.0, ambient_air=False)
     t = np.arange(10000) * 1000.0
@@ -51,7 +51,7 @@ def test_a_knock_is_a_spike_and_a_pull_a_plateau() -> None:
 
 
 def test_gaps_restart_the_observer_and_end_a_sustained_run() -> None:
-    obs = ForceObserver(BASE)
+    obs = ForceObserver.for_profile(BASE)
     e = np.full(2000, 0.2)
     e[1000:1010] = np.nan
     f = obs.run(e)

@@ -48,9 +48,9 @@ def test_each_family_pulls_the_base_down_5_to_25_cm_within_its_force_range(famil
         down = r.truth.hand_force_ned[:, 2]  # type: ignore[attr-defined]
         assert 0.9 <= down.max() <= 3.0 * 7.0 * 1.1 + 1.0  # 1-21 N (the tremor adds up to 8 %)
         assert down.min() >= -1e-6  # a pull never pushes up
-    assert 0.4 <= min(lengths) and max(lengths) <= 4.1
+    assert min(lengths) >= 0.4 and max(lengths) <= 4.1
     assert max(lengths) / min(lengths) > 1.5, "durations should vary widely"
-    assert 0.04 <= min(depths) and max(depths) <= 0.32
+    assert min(depths) >= 0.04 and max(depths) <= 0.32
 
 
 def test_slow_pulls_are_drawn_and_are_gentler_than_quick_ones() -> None:
@@ -83,13 +83,13 @@ def test_a_double_pull_lets_up_between_its_two_pulls() -> None:
 def test_force_people_push_the_same_on_every_airframe_and_hand_people_do_not() -> None:
     cfg = PeopleConfig(families=("trapezoid",))
     seed = 4
-    rb, rh = simulate(BASE, "sdp", seed, duration_s=10.0, people=cfg), simulate(HEXA, "sdp", seed, duration_s=10.0,
-                                                                                 people=cfg)
+    rb = simulate(BASE, "sdp", seed, duration_s=10.0, people=cfg)
+    rh = simulate(HEXA, "sdp", seed, duration_s=10.0, people=cfg)
     fb, fh = rb.truth.hand_force_ned[:, 2], rh.truth.hand_force_ned[:, 2]
     assert np.allclose(fb.max(), fh.max(), rtol=1e-6)
     cfg = PeopleConfig(families=("hand",))
-    rb, rh = simulate(BASE, "sdp", seed, duration_s=10.0, people=cfg), simulate(HEXA, "sdp", seed, duration_s=10.0,
-                                                                                 people=cfg)
+    rb = simulate(BASE, "sdp", seed, duration_s=10.0, people=cfg)
+    rh = simulate(HEXA, "sdp", seed, duration_s=10.0, people=cfg)
     fb, fh = rb.truth.hand_force_ned[:, 2], rh.truth.hand_force_ned[:, 2]
     assert abs(fb.max() - fh.max()) > 0.05 * fb.max()  # the arm feels the airframe
 
@@ -128,7 +128,8 @@ def test_a_model_trained_without_a_family_is_scored_on_it_and_not_on_its_own(
     assert code == 0
     card = json.loads((out / "model.json").read_text())
     assert card["training"]["people"]["excluded_families"] == ["slip"]
-    assert "slip" not in card["training"]["people"]["families"] and "hand" in card["training"]["people"]["families"]
+    trained = card["training"]["people"]["families"]
+    assert "slip" not in trained and "hand" in trained
     capsys.readouterr()
     res = tmp_path / "r.json"
     assert main(["evaluate", "--model", str(out), "--suite", "holdout-family", "--family", "slip",

@@ -54,6 +54,10 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     p.add_argument("--features", default=None,
                    help="the network's features, comma-separated (default: the ISP's recipe, "
                         "e.g. e_z,acc_norm,tilt for SDP)")
+    p.add_argument("--retune", default=None, metavar="MODEL",
+                   help="choose MODEL's decision again on the validation split of these options (the "
+                        "network's threshold and persistence, and the observed force's rule) and rewrite "
+                        "its card; no training")
     p.add_argument("--lstm", default="200,100", help="LSTM layer sizes (default 200,100)")
     p.add_argument("--dense", type=int, default=50)
     p.add_argument("--dropout", type=float, default=0.2)
@@ -226,6 +230,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                     return code
             return 0
         train = [*train, *real]
+        if args.retune:
+            return _retune(args, cfg, base, val)
         if args.search:
             return _search(args, cfg, train, val, test)
         return _train_and_save(args, cfg, base, frames, pos, neg, train, val, test, real, t0)
@@ -244,14 +250,15 @@ def _train_and_save(args: argparse.Namespace, cfg: Any, base: Any, frames: list[
     from companion.train.recipes import EVAL_SEED_START
 
     result = fit(cfg, train, val, quiet=args.quiet)
-    threshold, persistence_s, table = _tune_threshold(cfg, result, val)
+    threshold, persistence_s, rule, table = _tune_threshold(cfg, result, val, base)
     if not args.quiet:
-        rows = ", ".join(f"{t:g} for {ps:g} s: {d}/{n} found, {f} false" for t, ps, d, n, f in table)
-        print(f"decision on validation: {rows} → P > {threshold:g} for {persistence_s:g} s", file=sys.stderr)
+        print(f"decision on validation: {_decision_text(threshold, persistence_s, rule, table)}",
+              file=sys.stderr)
     cfg = replace(cfg, threshold=threshold, persistence_s=persistence_s)
     persistence = max(1, round(cfg.persistence_s * cfg.rate_hz))
     b_feature, b_threshold = fit_baseline(cfg.isp, train, persistence, cfg.grace_s)
     card = ModelCard(
+        force_rule=_force_rule(rule, base),
         isp=cfg.isp, features=cfg.features, tid_rate_hz=1000.0, tid_base=base.name,
         tid_hash=tid_signature(base, 1000.0), tid_variants={}, rate_hz=cfg.rate_hz,
         architecture=cfg.architecture, mean=tuple(float(v) for v in result.mean),
@@ -277,8 +284,7 @@ def _train_and_save(args: argparse.Namespace, cfg: Any, base: Any, frames: list[
             "train_seconds": round(result.seconds, 1), "history": result.history,
         },
         evaluation={"validation": result.validation.summary(),
-                    "threshold_on_validation": [{"threshold": t, "persistence_s": ps, "detected": d,
-                                                 "interactions": n, "false": f} for t, ps, d, n, f in table],
+                    "threshold_on_validation": table,
                     "baseline": {"feature": b_feature, "threshold": b_threshold,
                                  "rule": f"{b_feature} > threshold for the persistence time; threshold: the "
                                          "highest recall with no false detection on the training split"}},
@@ -298,15 +304,24 @@ def _train_and_save(args: argparse.Namespace, cfg: Any, base: Any, frames: list[
 #: the persistence times (s) the decision is chosen among on validation, beside the threshold:
 #: a knock is short, a pull is not
 PERSISTENCES_S = (0.05, 0.1, 0.2)
+#: the observed force's rules (N, s held) the decision may add to the network's, on validation;
+#: None: the network alone
+FORCE_RULES: tuple[tuple[float, float] | None, ...] = (
+    None, *((f, h) for h in (0.3, 0.6, 1.0) for f in (0.75, 1.0, 1.5, 2.0, 3.0)))
 
 
-def _tune_threshold(cfg: Any, result: Any,
-                    val: list[Any]) -> tuple[float, float, list[tuple[float, float, int, int, int]]]:
+def _tune_threshold(cfg: Any, result: Any, val: list[Any], base: Any = None
+                    ) -> tuple[float, float, tuple[float, float] | None, list[dict[str, Any]]]:
     """The decision rule from the validation split (families used in training only): the best
-    ``detected − FALSE_COST × false`` over :data:`THRESHOLDS` × :data:`PERSISTENCES_S` (ties
-    keep the lower threshold, then the shorter persistence: the faster call)."""
+    ``detected − FALSE_COST × false`` over :data:`THRESHOLDS` × :data:`PERSISTENCES_S` and, for
+    a pull detector given the ``base`` profile, each of :data:`FORCE_RULES` OR'd with the
+    network (one call per pull, :func:`~companion.detector.merge_calls`). Ties keep the lower
+    threshold, the shorter persistence, the network alone, then the higher force."""
+
     from companion.decision import Decision
+    from companion.detector import Detection, merge_calls
     from companion.lstm import StreamingLstm
+    from companion.observer import ForceObserver, SustainedForce
     from companion.train.fit import FALSE_COST, THRESHOLDS
     from companion.train.scoring import Score, score_recording
 
@@ -315,21 +330,93 @@ def _tune_threshold(cfg: Any, result: Any,
     for rec in val:
         lstm.reset()
         probs.append(lstm.run((rec.features(cfg.features) - result.mean) / result.std))
-    table = []
-    best: tuple[float, float] = (THRESHOLDS[0], PERSISTENCES_S[0])
+    rules = [r for r in FORCE_RULES if r is None or (base is not None and "e_z" in cfg.features
+                                                       and cfg.isp in ("sdp", "cddp"))]
+    force_at: dict[tuple[float, float], list[list[float]]] = {}
+    if len(rules) > 1:
+        loop, mass = base.loops.altitude, base.mass_kg
+        forces = [ForceObserver(loop, mass, cfg.rate_hz).run(rec.features(("e_z",))[:, 0]) for rec in val]
+        for r in rules:
+            if r is not None:
+                force_at[r] = [SustainedForce(r[0], r[1]).run(rec.time_us, f)
+                               for rec, f in zip(val, forces, strict=True)]
+    table: list[dict[str, Any]] = []
+    best: tuple[float, float, tuple[float, float] | None] = (THRESHOLDS[0], PERSISTENCES_S[0], None)
     best_key = -float("inf")
     for pers_s in PERSISTENCES_S:
         persistence = max(1, round(pers_s * cfg.rate_hz))
         for thr in THRESHOLDS:
-            s = Score()
-            for rec, p in zip(val, probs, strict=True):
-                fired = Decision(thr, persistence).run(p)
-                s.add(score_recording(rec.name, rec.interactions, rec.time_us[fired], cfg.isp, cfg.grace_s))
-            table.append((thr, pers_s, s.detected, s.interactions, s.false_detections))
-            key = s.detected - FALSE_COST * s.false_detections
-            if key > best_key:
-                best, best_key = (thr, pers_s), key
-    return best[0], best[1], table
+            net = [rec.time_us[Decision(thr, persistence).run(p)].tolist()
+                   for rec, p in zip(val, probs, strict=True)]
+            for r in rules:
+                s = Score()
+                for k, rec in enumerate(val):
+                    calls = [Detection(t, 1.0) for t in net[k]]
+                    if r is not None:
+                        calls += [Detection(t, 1.0, "force") for t in force_at[r][k]]
+                    kept, _ = merge_calls(calls)
+                    s.add(score_recording(rec.name, rec.interactions, [d.time_us for d in kept], cfg.isp,
+                                          cfg.grace_s))
+                row = {"threshold": thr, "persistence_s": pers_s, "detected": s.detected,
+                       "interactions": s.interactions, "false": s.false_detections}
+                if r is not None:
+                    row["force_n"], row["hold_s"] = r
+                table.append(row)
+                key = s.detected - FALSE_COST * s.false_detections
+                if key > best_key:
+                    best, best_key = (thr, pers_s, r), key
+    return best[0], best[1], best[2], table
+
+
+def _retune(args: argparse.Namespace, cfg: Any, base: Any, val: list[Any]) -> int:
+    """Choose an existing model's decision again on this validation split (its card's families and
+    seeds should be these: the card records both)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from companion.model import load_model, save_model
+
+    model = load_model(args.retune)
+    model.check_tid(base)
+    card = model.card
+    if card.isp != cfg.isp:
+        print(f"error: {args.retune} detects {card.isp}, not {cfg.isp}", file=sys.stderr)
+        return 2
+    cfg = replace(cfg, features=card.features, rate_hz=card.rate_hz)
+    result = SimpleNamespace(weights=model.weights, mean=np.asarray(card.mean), std=np.asarray(card.std))
+    threshold, persistence_s, rule, table = _tune_threshold(cfg, result, val, base)
+    text = _decision_text(threshold, persistence_s, rule, table)
+    print(f"decision on validation: {text}", file=sys.stderr)
+    training = dict(card.training, retuned={
+        "command": "companion " + " ".join(shlex.quote(w) for w in getattr(args, "argv", sys.argv[1:])),
+        "code_revision": _revision(),
+        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "validation_recordings": len(val), "decision": text,
+        "before": {"threshold": card.threshold, "persistence_s": card.persistence_s,
+                   "force": card.force_rule.to_json() if card.force_rule else None}})
+    evaluation = dict(card.evaluation, threshold_on_validation=table)
+    save_model(model.path, replace(card, threshold=threshold, persistence_s=persistence_s,
+                                   force_rule=_force_rule(rule, base), training=training,
+                                   evaluation=evaluation), model.weights)
+    return 0
+
+
+def _force_rule(rule: tuple[float, float] | None, base: Any) -> Any:
+    from companion.model import ForceRule
+
+    if rule is None:
+        return None
+    return ForceRule(force_n=rule[0], hold_s=rule[1], loop=base.loops.altitude, mass_kg=base.mass_kg)
+
+
+def _decision_text(threshold: float, persistence_s: float, rule: tuple[float, float] | None,
+                   table: list[dict[str, Any]]) -> str:
+    row = next(r for r in table if r["threshold"] == threshold and r["persistence_s"] == persistence_s
+               and (r.get("force_n"), r.get("hold_s")) == ((rule[0], rule[1]) if rule else (None, None)))
+    force = f" or a force of {rule[0]:g} N held {rule[1]:g} s" if rule else ""
+    return (f"P > {threshold:g} for {persistence_s:g} s{force}: {row['detected']}/{row['interactions']} "
+            f"found, {row['false']} false ({len(table)} rules tried)")
 
 
 def _score_test(model: Any, test: list[Any], b_feature: str, b_threshold: float) -> dict[str, Any]:

@@ -214,7 +214,7 @@ def run_job(job: EvalJob) -> JobResult:
         paper, paper_fired = PaperDetector(_paper()), []
     paper_t0: float | None = None
     det.trace = []
-    observer = None if is_yaw else ForceObserver(job.base)
+    observer = None if is_yaw else ForceObserver.for_profile(job.base)
     forces: list[tuple[np.ndarray[Any, Any], np.ndarray[Any, Any]]] = []
     for batches in pipe.stream(Received(1, 1, m) for _, m in r.messages):
         for batch in batches:
