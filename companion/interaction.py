@@ -74,6 +74,9 @@ class _Tracked:
                 self._step(float(times[k]), float(probs[k]))
                 k += 1
             onset = self.run_start_us if math.isfinite(self.run_start_us) else d.time_us
+            rule = det.model.card.force_rule
+            if d.by == "force" and rule is not None:
+                onset = d.time_us - rule.hold_s * 1e6  # the force has been held since then
             out.append(Finding(det.model.card.isp, d.time_us, d.p, onset))
         for i in range(k, len(times)):
             self._step(float(times[i]), float(probs[i]))
