@@ -40,7 +40,7 @@ broker:
 test: $(TEST_STAMP) broker
 	$(BIN)/ruff check companion tests bench
 	$(BIN)/mypy companion
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest --hypothesis-profile=ci
 
 clean:
 	rm -rf $(VENV) build *.egg-info
