@@ -521,7 +521,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         if args.record:
             for m in models:
                 ev = dict(m.card.evaluation)
-                ev.setdefault("suites", {}).update(all_results)
+                suites = ev.setdefault("suites", {})
+                for name, res in all_results.items():
+                    # merged per label: each held-out family (or airframe variant) keeps its own
+                    merged = suites.get(name) if isinstance(suites.get(name), dict) else {}
+                    suites[name] = {**merged, **res}
                 save_model(m.path, replace(m.card, evaluation=ev), m.weights)
         return 0
     except (CompanionError, ValueError) as exc:
