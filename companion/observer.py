@@ -21,10 +21,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import signal
 
 from companion.loopmodel import impedance
 from companion.profile import Loop, Profile
+from companion.sos import bilinear_zpk, sosfilt_zi, zpk2sos
 
 Array = NDArray[np.float64]
 
@@ -51,9 +51,14 @@ class ForceObserver:
                              controller=controller)
         w = 2.0 * math.pi * cutoff_hz
         roll = np.polymul(np.polymul([1.0 / w, 1.0], [1.0 / w, 1.0]), [1.0 / w, 1.0])
+        full = np.polymul(den, roll)
         self.rate_hz = rate_hz
-        self.b, self.a = signal.bilinear(num, np.polymul(den, roll), fs=rate_hz)
         self.static_n_per_m = float(np.polyval(num, 0.0) / np.polyval(den, 0.0))
+        # designed as the TID's filters are (companion.sos: scipy.signal's arithmetic without
+        # its import, which the service's start-up cannot afford), run as second-order sections
+        z, p, k = bilinear_zpk(np.roots(num), np.roots(full), float(num[0] / full[0]), rate_hz)
+        self.sos = zpk2sos(z, p, k)
+        self._zi1 = sosfilt_zi(self.sos)
         self._zi: Array | None = None
 
     @classmethod
@@ -62,6 +67,14 @@ class ForceObserver:
 
     def reset(self) -> None:
         self._zi = None
+
+    def response(self, f_hz: float) -> complex:
+        """The digital filter's gain at ``f_hz`` (N/m)."""
+        zz = np.exp(2j * math.pi * f_hz / self.rate_hz)
+        h = complex(1.0)
+        for b0, b1, b2, a0, a1, a2 in self.sos:
+            h *= (b0 + b1 / zz + b2 / zz**2) / (a0 + a1 / zz + a2 / zz**2)
+        return h
 
     def run(self, e_z: Array) -> Array:
         """F for each sample of ``e_z`` (m), continuing from the previous call."""
@@ -72,11 +85,28 @@ class ForceObserver:
         for k, (a, b) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
             if self._zi is None or k > 0 or a > 0:
                 # start at rest at the run's first value: its static force, no transient
-                self._zi = signal.lfilter_zi(self.b, self.a) * e[a]
-            out[a:b], self._zi = signal.lfilter(self.b, self.a, e[a:b], zi=self._zi)
+                self._zi = self._zi1 * e[a]
+            out[a:b] = self._filter(e[a:b])
         if len(e) and not finite[-1]:
             self._zi = None
         return out
+
+    def _filter(self, x: Array) -> Array:
+        """scipy.signal.sosfilt's recursion (transposed direct form II), carrying the state."""
+        assert self._zi is not None
+        zi = [list(r) for r in self._zi.tolist()]
+        secs = [tuple(r) for r in self.sos.tolist()]
+        y = x.tolist()
+        for n, v in enumerate(y):
+            for i, (b0, b1, b2, _, a1, a2) in enumerate(secs):
+                z = zi[i]
+                out = b0 * v + z[0]
+                z[0] = b1 * v - a1 * out + z[1]
+                z[1] = b2 * v - a2 * out
+                v = out
+            y[n] = v
+        self._zi = np.asarray(zi)
+        return np.asarray(y)
 
 
 @dataclass

@@ -6,7 +6,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy import signal
 
 from companion.observer import ForceObserver, SustainedForce
 from companion.profile import load_profile
@@ -20,9 +19,9 @@ def test_at_s_0_it_is_the_loops_static_stiffness_and_it_rolls_off_above() -> Non
     obs = ForceObserver.for_profile(BASE)
     loop = BASE.loops.altitude
     assert np.isclose(obs.static_n_per_m, loop.K_eq * BASE.mass_kg * loop.K_c)  # 10.6 N/m
-    _, h = signal.freqz(obs.b, obs.a, worN=[0.0, 2 * np.pi * 200.0 / 1000.0])
-    assert np.isclose(abs(h[0]), obs.static_n_per_m, rtol=1e-6)
-    assert abs(h[1]) < 0.05 * abs(np.polyval([BASE.mass_kg, 0, 0], 2j * np.pi * 200.0))  # rolled off
+    assert np.isclose(abs(obs.response(0.0)), obs.static_n_per_m, rtol=1e-6)
+    # at 200 Hz the improper m s² part would be 1.6 MN/m; the roll-off keeps it below 5 % of that
+    assert abs(obs.response(200.0)) < 0.05 * abs(np.polyval([BASE.mass_kg, 0, 0], 2j * np.pi * 200.0))
     # a held error: the static force, from the first sample on (the filter starts at rest there)
     f = obs.run(np.full(3000, 0.1))
     assert np.allclose(f, 0.1 * obs.static_n_per_m, rtol=1e-4)
