@@ -188,8 +188,14 @@ def _attitude_loop(flight: Flight, name: str, alt: LoopResult, pwm_per_thr: floa
         # measured: the plant is then fitted in the controller's own units, no mixer assumed
         fit = fit_plant(dev @ gains / float(gains @ gains), accel, rate, fit_m, hold_m)
         k_eq = fit.k[0]
-        if name == "yaw" and int(np.sign(gains).sum()) == 0:
-            spin = tuple(int(v) for v in np.sign(gains))
+        if name == "yaw":
+            # the balanced sign pattern nearest the measured gains (half the motors each way):
+            # their own signs where they balance, else the larger half +1 (a motor whose gain
+            # is near zero in a noisy PID_TUNING must not leave the spin unmeasured)
+            order = np.argsort(-gains)
+            balanced = np.full(len(gains), -1)
+            balanced[order[: len(gains) // 2]] = 1
+            spin = tuple(int(v) for v in (np.sign(gains) if int(np.sign(gains).sum()) == 0 else balanced))
         how_k = (f"K_eq fitted on the {name} controller's output (ArduPilot's PID_TUNING: each "
                  f"motor moves {np.mean(np.abs(gains)):.1f} µs per unit of it)")
     elif name == "yaw":
