@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from companion.decision import Decision
 from companion.lstm import Runtime, StreamingLstm
 from companion.model import Model
-from companion.observer import ForceObserver, SustainedForce
+from companion.observer import FORCE_FEATURE, ForceObserver, SustainedForce
 from companion.pipeline import FeatureBatch
 
 Array = NDArray[np.float64]
@@ -160,7 +160,7 @@ class Detector:
                  persistence_s: float | None = None, network: Runtime = "auto") -> None:
         c = model.card
         self.model = model
-        self.steps = Steps(c.features, c.decimation)
+        self.steps = Steps(c.tid_inputs, c.decimation)
         self.lstm = StreamingLstm(model.weights, runtime=network)
         self._mean = np.asarray(c.mean)
         self._inv_std = 1.0 / np.asarray(c.std)
@@ -171,10 +171,16 @@ class Detector:
         self.last_time_us = float("nan")
         rule = c.force_rule
         self.force: tuple[ForceObserver, SustainedForce] | None = None
+        self._e_z = c.tid_inputs.index("e_z") if "e_z" in c.tid_inputs else -1
         if rule is not None:
-            self._e_z = c.features.index("e_z")
             self.force = (ForceObserver(rule.loop, rule.mass_kg, c.rate_hz),
                           SustainedForce(rule.force_n, rule.hold_s))
+        #: the observer that makes the network's force_z input
+        self._force_in: ForceObserver | None = None
+        if c.observer is not None:
+            self._force_in = ForceObserver(c.observer.loop, c.observer.mass_kg, c.rate_hz)
+        #: each network input's column in the steps (the force input's: -1, observed from e_z)
+        self._cols = [c.tid_inputs.index(f) if f != FORCE_FEATURE else -1 for f in c.features]
         self._last_by: tuple[str, float] | None = None
         #: set to a list to record (step times, P) of every segment (plots, analysis)
         self.trace: list[tuple[Array, Array]] | None = None
@@ -189,12 +195,28 @@ class Detector:
         if self.force is not None:
             self.force[0].reset()
             self.force[1].reset()
+        if self._force_in is not None:
+            self._force_in.reset()
 
     def push(self, batch: FeatureBatch) -> list[Detection]:
         out: list[Detection] = []
         for seg in self.steps.push(batch):
             out.extend(self._run(seg))
         return out
+
+    def inputs(self, seg: Segment) -> Array:
+        """The network's inputs for one segment's steps (columns of the card's
+        :attr:`~companion.model.ModelCard.tid_inputs`), in the card's feature order, not yet
+        normalised: ``force_z`` observed from the e_z steps, carrying the observer's state."""
+        if self._force_in is None:
+            return seg.x if self._cols == list(range(seg.x.shape[1])) else seg.x[:, self._cols]
+        observer = self._force_in
+        if seg.start:
+            observer.reset()
+        x = np.empty((seg.x.shape[0], len(self._cols)))
+        for j, col in enumerate(self._cols):
+            x[:, j] = seg.x[:, col] if col >= 0 else observer.run(seg.x[:, self._e_z])
+        return x
 
     def probabilities(self, seg: Segment) -> Array:
         """P for one segment's steps (resetting the state first when the segment starts)."""
@@ -204,7 +226,7 @@ class Detector:
             if self.force is not None:
                 self.force[0].reset()
                 self.force[1].reset()
-        p: Array = self.lstm.run((seg.x - self._mean) * self._inv_std).astype(np.float64)
+        p: Array = self.lstm.run((self.inputs(seg) - self._mean) * self._inv_std).astype(np.float64)
         return p
 
     def _run(self, seg: Segment) -> list[Detection]:

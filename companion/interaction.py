@@ -152,7 +152,7 @@ class DetectionPath:
         self.airframe, self.base, self.models = airframe, base, tuple(models)
         # only the TID features the models read (and ``extra_features``, e.g. for a plot):
         # every other feature's arithmetic and filter would be computed for nothing
-        wanted = {f for m in models for f in m.card.features} | set(extra_features)
+        wanted = {f for m in models for f in m.card.tid_inputs} | set(extra_features)
         self.pipeline = FeaturePipeline(airframe, base, first.tid_rate_hz,
                                         dict(first.tid_variants),  # type: ignore[arg-type]
                                         tid_features=wanted)

@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 
 from companion.errors import ModelError
 from companion.lstm import LayerWeights, NetworkWeights
+from companion.observer import FORCE_FEATURE
 from companion.profile import Loop, Profile
 from companion.tid import FEATURES, TidTransform, Variant
 
@@ -51,6 +52,7 @@ __all__ = [
     "ForceRule",
     "Model",
     "ModelCard",
+    "ObserverSpec",
     "load_model",
     "save_model",
     "tensor_hash",
@@ -87,10 +89,24 @@ class ForceRule:
     mass_kg: float
 
     def to_json(self) -> dict[str, Any]:
-        lp = self.loop
         return {"force_n": self.force_n, "hold_s": self.hold_s, "mass_kg": self.mass_kg,
-                "loop": {"K_c": lp.K_c, "K_d": lp.K_d, "K_eq": lp.K_eq, "T_p": lp.T_p, "T_1": lp.T_1,
-                         "tau": lp.tau}}
+                "loop": _loop_json(self.loop)}
+
+
+@dataclass(frozen=True, slots=True)
+class ObserverSpec:
+    """The force observer a model's ``force_z`` input is made by (:mod:`companion.observer`): the
+    base's altitude ``loop`` (a PD loop) and mass, run on the detector's e_z steps."""
+
+    loop: Loop
+    mass_kg: float
+
+    def to_json(self) -> dict[str, Any]:
+        return {"mass_kg": self.mass_kg, "loop": _loop_json(self.loop)}
+
+
+def _loop_json(lp: Loop) -> dict[str, float]:
+    return {"K_c": lp.K_c, "K_d": lp.K_d, "K_eq": lp.K_eq, "T_p": lp.T_p, "T_1": lp.T_1, "tau": lp.tau}
 
 
 @dataclass(frozen=True, slots=True)
@@ -114,6 +130,17 @@ class ModelCard:
     evaluation: dict[str, Any] = field(default_factory=dict)
     #: the observed force's rule OR'd with the network's decision (None: the network alone)
     force_rule: ForceRule | None = None
+    #: what makes the ``force_z`` input (None: the model has none)
+    observer: ObserverSpec | None = None
+
+    @property
+    def tid_inputs(self) -> tuple[str, ...]:
+        """The TID features the detector's steps are made of: the network's own, ``force_z``
+        replaced by the e_z it is observed from (and e_z added for the force rule)."""
+        names = [f for f in self.features if f != FORCE_FEATURE]
+        if (FORCE_FEATURE in self.features or self.force_rule is not None) and "e_z" not in names:
+            names.append("e_z")
+        return tuple(names)
 
     @property
     def decimation(self) -> int:
@@ -132,6 +159,7 @@ class ModelCard:
             decision["force"] = self.force_rule.to_json()
         arch = d.pop("architecture")
         arch["lstm"] = list(arch["lstm"])
+        extra = {} if self.observer is None else {"observer": self.observer.to_json()}
         return {
             "format": FORMAT,
             "version": FORMAT_VERSION,
@@ -146,6 +174,7 @@ class ModelCard:
             "weights": {"file": WEIGHTS_FILE, "sha256": self.weights_sha256},
             "training": self.training,
             "evaluation": self.evaluation,
+            **extra,
         }
 
 
@@ -178,7 +207,7 @@ class Model:
 
     def check_features(self, available: set[str] | frozenset[str] | Mapping[str, Any]) -> None:
         """:class:`ModelError` naming the features the model needs that are not available."""
-        missing = [f for f in self.card.features if f not in available]
+        missing = [f for f in self.card.tid_inputs if f not in available]
         if missing:
             raise ModelError(self.path, f"needs feature(s) {', '.join(missing)} that the pipeline "
                                         f"does not provide (it has {', '.join(sorted(available))})")
@@ -393,7 +422,8 @@ class _Card:
 def _parse_card(path: Path, raw: object) -> ModelCard:
     r = _Card(path)
     top = r.obj(raw, "(card)", {"format", "version", "isp", "features", "tid", "rate_hz", "architecture",
-                                "normalisation", "decision", "weights", "training", "evaluation"})
+                                "normalisation", "decision", "weights", "training", "evaluation"},
+                {"observer"})
     if top["format"] != FORMAT:
         raise r.fail("format", f"{top['format']!r}; expected {FORMAT!r}")
     if top["version"] != FORMAT_VERSION:
@@ -405,8 +435,19 @@ def _parse_card(path: Path, raw: object) -> ModelCard:
     if not isinstance(feats, list) or not feats or not all(isinstance(f, str) for f in feats):
         raise r.fail("features", f"expected a non-empty list of feature names, got {feats!r}")
     for f in feats:
-        if f not in FEATURES:
-            raise r.fail("features", f"unknown feature {f!r}; expected names from {sorted(FEATURES)}")
+        if f not in FEATURES and f != FORCE_FEATURE:
+            raise r.fail("features", f"unknown feature {f!r}; expected names from "
+                                     f"{sorted([*FEATURES, FORCE_FEATURE])}")
+    observer = None
+    if FORCE_FEATURE in feats:
+        if "observer" not in top:
+            raise r.fail("observer", f"the {FORCE_FEATURE} input needs the observer that makes it: "
+                                     "missing key 'observer' (mass_kg, loop)")
+        ob = r.obj(top["observer"], "observer", {"mass_kg", "loop"})
+        observer = ObserverSpec(loop=_parse_loop(r, ob["loop"], "observer.loop"),
+                                mass_kg=r.num(ob["mass_kg"], "observer.mass_kg", 0.01, 1000.0))
+    elif "observer" in top:
+        raise r.fail("observer", f"an observer, but no {FORCE_FEATURE} among the features")
     if len(set(feats)) != len(feats):
         raise r.fail("features", "a feature is listed twice")
     tid = r.obj(top["tid"], "tid", {"rate_hz", "base", "hash", "variants"})
@@ -439,13 +480,7 @@ def _parse_card(path: Path, raw: object) -> ModelCard:
             raise r.fail("decision.force", "the observed force's rule reads e_z, which this model's "
                                            "features do not include")
         fr = r.obj(dec["force"], "decision.force", {"force_n", "hold_s", "mass_kg", "loop"})
-        lp = r.obj(fr["loop"], "decision.force.loop", {"K_c", "K_d", "K_eq", "T_p", "T_1", "tau"})
-        loop = Loop(K_c=r.num(lp["K_c"], "decision.force.loop.K_c", 1e-9, 1e9),
-                    K_d=r.num(lp["K_d"], "decision.force.loop.K_d", 0.0, 1e9),
-                    K_eq=r.num(lp["K_eq"], "decision.force.loop.K_eq", 1e-9, 1e9),
-                    T_p=r.num(lp["T_p"], "decision.force.loop.T_p", 0.0, 10.0),
-                    T_1=r.num(lp["T_1"], "decision.force.loop.T_1", 1e-6, 1e6),
-                    tau=r.num(lp["tau"], "decision.force.loop.tau", 0.0, 1.0), inertia=1.0, assumed=False)
+        loop = _parse_loop(r, fr["loop"], "decision.force.loop")
         force_rule = ForceRule(force_n=r.num(fr["force_n"], "decision.force.force_n", 0.01, 1000.0),
                                hold_s=r.num(fr["hold_s"], "decision.force.hold_s", 0.01, 10.0), loop=loop,
                                mass_kg=r.num(fr["mass_kg"], "decision.force.mass_kg", 0.01, 1000.0))
@@ -460,7 +495,15 @@ def _parse_card(path: Path, raw: object) -> ModelCard:
         tid_hash=r.hexhash(tid["hash"], "tid.hash"), tid_variants=dict(variants), rate_hz=rate,
         architecture=arch, mean=mean, std=std, threshold=threshold, persistence_s=persistence,
         weights_sha256=r.hexhash(w["sha256"], "weights.sha256"), training=top["training"],
-        evaluation=top["evaluation"], force_rule=force_rule)
+        evaluation=top["evaluation"], force_rule=force_rule, observer=observer)
+
+
+def _parse_loop(r: _Card, v: object, key: str) -> Loop:
+    lp = r.obj(v, key, {"K_c", "K_d", "K_eq", "T_p", "T_1", "tau"})
+    return Loop(K_c=r.num(lp["K_c"], f"{key}.K_c", 1e-9, 1e9), K_d=r.num(lp["K_d"], f"{key}.K_d", 0.0, 1e9),
+                K_eq=r.num(lp["K_eq"], f"{key}.K_eq", 1e-9, 1e9),
+                T_p=r.num(lp["T_p"], f"{key}.T_p", 0.0, 10.0), T_1=r.num(lp["T_1"], f"{key}.T_1", 1e-6, 1e6),
+                tau=r.num(lp["tau"], f"{key}.tau", 0.0, 1.0), inertia=1.0, assumed=False)
 
 
 def _vector(r: _Card, v: object, key: str, n: int) -> tuple[float, ...]:

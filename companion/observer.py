@@ -28,7 +28,11 @@ from companion.sos import bilinear_zpk, sosfilt_zi, zpk2sos
 
 Array = NDArray[np.float64]
 
-__all__ = ["CUTOFF_HZ", "ForceObserver", "SustainedForce"]
+__all__ = ["CUTOFF_HZ", "FORCE_FEATURE", "ForceObserver", "SustainedForce"]
+
+FORCE_FEATURE = "force_z"
+"""The observed force as a network input: the observer run on the detector's e_z steps (the
+TID's e_z block means), restarted with them at every new segment."""
 
 CUTOFF_HZ = 4.0
 """The observer's roll-off (third order): above the loops' bandwidth, below the rotor noise."""

@@ -202,3 +202,67 @@ def test_a_malformed_force_rule_is_refused_by_name(tmp_path: Path) -> None:
     card_file.write_text(json.dumps(card))
     with pytest.raises(ModelError, match="K_c"):
         load_model(model.path)
+
+
+def _force_input_model(tmp_path: Path):  # type: ignore[no-untyped-def]
+    from dataclasses import replace
+
+    from companion.model import ObserverSpec, load_model
+
+    # acc_norm is known from the hover on, as the recording's steps are: the two start together
+    feats = ("e_z", "acc_norm", "force_z")
+    net = _net(3, Architecture((8,), 4, 0.0), seed=11)
+    m = _model(tmp_path, net, ("e_z", "acc_norm", "tilt"))
+    card = replace(m.card, features=feats, mean=(0.01, 0.6, 0.1), std=(0.05, 0.8, 0.5),
+                   observer=ObserverSpec(BASE.loops.altitude, BASE.mass_kg))
+    save_model(m.path, card, m.weights)
+    return load_model(m.path), net
+
+
+def test_the_force_input_is_observed_the_same_in_training_and_in_service(tmp_path: Path) -> None:
+    from companion.messages import Received
+    from companion.pipeline import FeaturePipeline
+    from companion.sim.scenarios import simulate
+    from companion.train.data import SimJob, simulate_one
+
+    model, net = _force_input_model(tmp_path)
+    assert model.card.tid_inputs == ("e_z", "acc_norm")  # the force comes from e_z, not the TID
+    rec = simulate_one(SimJob(BASE, BASE, "sdp", 3, 8.0, 10))
+    force = rec.features(("force_z",))[:, 0]
+    # a person's pull of 1-3 N shows in newtons (the hover itself: a few hundredths)
+    assert force.max() > 0.8 and np.median(np.abs(force[:100])) < 0.1
+    # the service: the same scenario's messages through the pipeline and the streaming detector
+    r = simulate(BASE, "sdp", 3, duration_s=8.0)
+    det = Detector(model)
+    det.trace = []
+    for batches in FeaturePipeline(BASE, BASE).stream(Received(1, 1, m) for _, m in r.messages):
+        for b in batches:
+            det.push(b)
+    t = np.concatenate([tt for tt, _ in det.trace])
+    p = np.concatenate([pp for _, pp in det.trace])
+    # training: the recording's columns, normalised as the card says, through torch
+    x = (rec.features(model.card.features) - np.asarray(model.card.mean)) / np.asarray(model.card.std)
+    want = _torch_p(net, x)
+    common, i, j = np.intersect1d(t, rec.time_us, return_indices=True)
+    assert len(common) > 0.9 * len(rec.time_us)
+    assert np.max(np.abs(p[i] - want[j])) < 1e-4
+    assert want.std() > 0.01
+
+
+def test_a_force_input_without_its_observer_is_refused_by_name(tmp_path: Path) -> None:
+    import json
+
+    from companion.errors import ModelError
+    from companion.model import load_model
+
+    model, _ = _force_input_model(tmp_path)
+    card_file = Path(model.path) / "model.json"
+    card = json.loads(card_file.read_text())
+    del card["observer"]["loop"]["T_p"]
+    card_file.write_text(json.dumps(card))
+    with pytest.raises(ModelError, match=r"observer\.loop"):
+        load_model(model.path)
+    del card["observer"]
+    card_file.write_text(json.dumps(card))
+    with pytest.raises(ModelError, match="observer"):
+        load_model(model.path)

@@ -159,6 +159,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         print("error: training needs torch: pip install -e '.[train]'", file=sys.stderr)
         return 2
     from companion.model import Architecture
+    from companion.observer import FORCE_FEATURE
     from companion.profile import load_profile
     from companion.train import recipes
     from companion.train.data import ALL_FEATURES, SimJob, real_flights, simulate_recordings, split
@@ -184,6 +185,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if bad or not feats:
             print(f"error: --features {args.features!r}: expected names from {', '.join(ALL_FEATURES)}",
                   file=sys.stderr)
+            return 2
+        if FORCE_FEATURE in feats and not base.loops.altitude.is_pd:
+            print(f"error: --features {FORCE_FEATURE}: the base {base.name!r} has no PD altitude loop "
+                  "for the observer (a model card carries a PD loop)", file=sys.stderr)
             return 2
         cfg = TrainConfig(isp=args.isp, features=feats, architecture=arch,
                           optimizer=args.optimizer, max_epochs=args.epochs, patience=args.patience,
@@ -245,7 +250,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def _train_and_save(args: argparse.Namespace, cfg: Any, base: Any, frames: list[Any], pos: Any, neg: Any,
                     train: list[Any], val: list[Any], test: list[Any], real: list[Any], t0: float) -> int:
-    from companion.model import ModelCard, save_model, tid_signature
+    from companion.model import ModelCard, ObserverSpec, save_model, tid_signature
+    from companion.observer import FORCE_FEATURE
     from companion.train.fit import fit, fit_baseline
     from companion.train.recipes import EVAL_SEED_START
 
@@ -259,6 +265,7 @@ def _train_and_save(args: argparse.Namespace, cfg: Any, base: Any, frames: list[
     b_feature, b_threshold = fit_baseline(cfg.isp, train, persistence, cfg.grace_s)
     card = ModelCard(
         force_rule=_force_rule(rule, base),
+        observer=ObserverSpec(base.loops.altitude, base.mass_kg) if FORCE_FEATURE in cfg.features else None,
         isp=cfg.isp, features=cfg.features, tid_rate_hz=1000.0, tid_base=base.name,
         tid_hash=tid_signature(base, 1000.0), tid_variants={}, rate_hz=cfg.rate_hz,
         architecture=cfg.architecture, mean=tuple(float(v) for v in result.mean),

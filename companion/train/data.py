@@ -30,6 +30,7 @@ from companion.detector import Steps
 from companion.errors import DatasetError
 from companion.features import References, compute
 from companion.messages import Received
+from companion.observer import FORCE_FEATURE, ForceObserver
 from companion.pipeline import FeaturePipeline, concat, to_tid
 from companion.profile import Profile
 from companion.resample import AlignedBatch
@@ -48,7 +49,9 @@ __all__ = [
     "targets",
 ]
 
-ALL_FEATURES: tuple[str, ...] = tuple(FEATURES)
+ALL_FEATURES: tuple[str, ...] = (*FEATURES, FORCE_FEATURE)
+"""Every TID feature, and the force observed from the e_z steps (:data:`~companion.observer.FORCE_FEATURE`,
+through the base's altitude loop: what the detector computes for a model with that input)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -81,10 +84,12 @@ class Recording:
         return out
 
 
-def _steps_of(time_us: Array, tid: dict[str, Array], decimation: int) -> tuple[Array, Array]:
-    """The longest complete run of detector steps (the detector restarts at every gap)."""
-    x = np.column_stack([tid[f] for f in ALL_FEATURES])
-    segs = Steps(ALL_FEATURES, decimation).push_arrays(time_us, x, True)
+def _steps_of(time_us: Array, tid: dict[str, Array], decimation: int, base: Profile) -> tuple[Array, Array]:
+    """The longest complete run of detector steps (the detector restarts at every gap), with the
+    force observed from its e_z steps by the base's altitude loop, from rest at its first step."""
+    names = tuple(FEATURES)
+    x = np.column_stack([tid[f] for f in names])
+    segs = Steps(names, decimation).push_arrays(time_us, x, True)
     runs: list[tuple[Array, Array]] = []
     for s in segs:
         if s.start or not runs:
@@ -95,7 +100,8 @@ def _steps_of(time_us: Array, tid: dict[str, Array], decimation: int) -> tuple[A
     if not runs:
         return np.zeros(0), np.zeros((0, len(ALL_FEATURES)), np.float32)
     t, xs = max(runs, key=lambda r: len(r[0]))
-    return t, xs.astype(np.float32)
+    force = ForceObserver.for_profile(base, 1000.0 / decimation).run(xs[:, names.index("e_z")])
+    return t, np.column_stack([xs, force]).astype(np.float32)
 
 
 # --------------------------------------------------------------------------------------------
@@ -126,7 +132,7 @@ def simulate_one(job: SimJob) -> Recording:
     base = job.base if job.transform else job.airframe
     pipe = FeaturePipeline(job.airframe, base)
     fb = concat(pipe.run(Received(1, 1, m) for _, m in r.messages))
-    t, x = _steps_of(fb.time_us, fb.tid, job.decimation)
+    t, x = _steps_of(fb.time_us, fb.tid, job.decimation, base)
     d = r.describe()
     inter = tuple(
         Interaction(e["kind"], e["start_ms"] * 1000.0, e["end_ms"] * 1000.0,
@@ -189,7 +195,7 @@ _SOURCE_HASH: list[str] = []
 
 #: the modules a recording is made by (the simulator, the feature path, the detector's steps)
 _MAKERS = ("sim/*.py", "pipeline.py", "features.py", "tid.py", "resample.py", "frames.py", "profile.py",
-           "messages.py", "loopmodel.py", "detector.py", "train/data.py")
+           "messages.py", "loopmodel.py", "detector.py", "observer.py", "sos.py", "train/data.py")
 
 
 def _source_hash() -> str:
@@ -305,7 +311,7 @@ def real_flight(path: str | Path, base: Profile, decimation: int) -> Recording:
                       e_z_acc=float(np.mean(zero["e_z_acc"][:w])))
     phys = compute(batch, refs, mot)
     tid = to_tid(TidTransform(base, base, 1000.0), phys, refs, {})
-    steps_t, steps_x = _steps_of(time_us, tid, decimation)
+    steps_t, steps_x = _steps_of(time_us, tid, decimation, base)
     label = np.asarray(d["label"]) > 0.5
     edges = np.flatnonzero(np.diff(np.concatenate([[False], label, [False]]).astype(np.int8)))
     inter = tuple(Interaction("syt", float(time_us[a]), float(time_us[min(b, len(t) - 1)]),

@@ -380,6 +380,6 @@ def evaluate_real(model_paths: Sequence[str], folder: str | Path, base: Profile)
 
 def _detect_recording(model: Model, rec: Recording) -> list[float]:
     det = Detector(model)
-    p = det.probabilities(Segment(rec.time_us, rec.features(model.card.features).astype(np.float64), True))
+    p = det.probabilities(Segment(rec.time_us, rec.features(model.card.tid_inputs).astype(np.float64), True))
     return [float(rec.time_us[i]) for i in det.decision.run(p)]
 

@@ -107,7 +107,7 @@ def real_figure(path: Path, model_dir: Path, flight: Path) -> Path:
     model = load_model(model_dir)
     rec = real_flight(flight, base, model.card.decimation)
     det = Detector(model)
-    p = det.probabilities(Segment(rec.time_us, rec.features(model.card.features).astype(np.float64), True))
+    p = det.probabilities(Segment(rec.time_us, rec.features(model.card.tid_inputs).astype(np.float64), True))
     fired = det.decision.run(p)
     t = (rec.time_us - rec.time_us[0]) / 1e6
     fig, ax = plt.subplots(3, 1, figsize=(9, 6), sharex=True)
