@@ -79,7 +79,6 @@ SETTLE_S = 4.0  # after a calibration pull
 CAL_TEST = {0.5: 4.5, 1.0: 3.0}  # test amplitude (m/s²) by duration; 2.5 for longer pulls
 REF_PULL = ("cosine", 1.0, 10.0)  # the reference pull (shape, s, cm) that knocks and pushes scale
 DURATIONS = (0.5, 1.0, 2.0, 3.0, 4.0)
-PAPER_WARM_S = 2.0  # companion.train.evaluate.PAPER_WARM_S
 PAPER_INPUTS = ("e_z", "xacc", "yacc", "zacc", "roll", "pitch", "yaw")
 THRESHOLD_M = 0.03
 
@@ -494,10 +493,9 @@ def detect(tlog: Path, truth: dict[str, Any], air: Profile, base: Profile, model
     paper = None
     paper_fired: list[float] = []
     if paper_weights is not None:
-        from companion.train.papernet import PaperDetector
+        from companion.train.papernet import WARM_S, PaperDetector
 
-        paper = PaperDetector(paper_weights)
-    paper_t0: list[float | None] = [None]
+        paper = PaperDetector(paper_weights, warm_s=WARM_S)
     kept: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
     def sink(batch: FeatureBatch) -> None:
@@ -507,11 +505,7 @@ def detect(tlog: Path, truth: dict[str, Any], air: Profile, base: Profile, model
         kept.append((batch.time_us, batch.physical["e_z"], v["e_z"]))
         if paper is not None:
             got, _ = paper.push(batch.time_us, *(v[k] for k in PAPER_INPUTS))
-            if paper_t0[0] is None:
-                ok = np.flatnonzero(np.isfinite(v["e_z"]))
-                paper_t0[0] = float(batch.time_us[ok[0]]) if len(ok) else None
-            t0 = paper_t0[0]
-            paper_fired.extend(float(t) for t in got if t0 is not None and t >= t0 + PAPER_WARM_S * 1e6)
+            paper_fired.extend(float(t) for t in got)
         for seg in steps.push(batch):
             if seg.start or not runs:  # the threshold's rule restarts with the detector's
                 runs.append(([], []))

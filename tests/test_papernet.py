@@ -318,3 +318,16 @@ def test_a_real_hover_with_pushes_runs_through(weights: PaperWeights, variant: V
     assert np.all(np.isfinite(p)) and p.min() >= 0.0 and p.max() <= 1.0
     assert all(int(inputs[0][0]) <= t <= int(inputs[0][-1]) for t in fired)
     print(f"{FLIGHT4.name} {variant}: {len(fired)} firings at {[t / 1e6 for t in fired]} s")
+
+
+def test_firings_in_the_warm_up_are_left_out_and_later_ones_kept(weights: PaperWeights) -> None:
+    # 10 cm below the reference from the first sample, back for 2.5 s, down again
+    inputs = rest(6000, e_z=np.r_[np.full(1000, 0.1), np.zeros(2500), np.full(2500, 0.1)])
+    t0 = int(inputs[0][0])
+    cold, _ = detect(weights, *inputs)
+    assert cold[0] < t0 + 1_000_000 < cold[-1]
+    det = PaperDetector(weights, warm_s=1.0)
+    warm = [t for a in range(0, 6000, 700) for t in det.push(*(x[a:a + 700] for x in inputs))[0]]
+    assert warm == [t for t in cold if t >= t0 + 1_000_000]
+    with pytest.raises(ValueError, match="warm_s"):
+        PaperDetector(weights, warm_s=-1.0)

@@ -171,10 +171,6 @@ def paper_available() -> str | None:
     return None
 
 
-#: the paper's network starts cold at the hover here: its detections in its first seconds are
-#: left out (from a zero state it is erratic for 1-2 s: its README)
-PAPER_WARM_S = 2.0
-
 #: the operating points of the ROC reported beside each suite's own decision: the model's P
 #: thresholds and the plain threshold's (m of e_z; rad of |yaw| for twists), each held for the
 #: model's persistence
@@ -209,10 +205,9 @@ def run_job(job: EvalJob) -> JobResult:
     paper: Any = None
     paper_fired: list[float] | None = None
     if job.paper:
-        from companion.train.papernet import PaperDetector
+        from companion.train.papernet import WARM_S, PaperDetector
 
-        paper, paper_fired = PaperDetector(_paper()), []
-    paper_t0: float | None = None
+        paper, paper_fired = PaperDetector(_paper(), warm_s=WARM_S), []
     det.trace = []
     observer = None if is_yaw else ForceObserver.for_profile(job.base)
     forces: list[tuple[np.ndarray[Any, Any], np.ndarray[Any, Any]]] = []
@@ -225,13 +220,7 @@ def run_job(job: EvalJob) -> JobResult:
                 v = batch.tid
                 got, _ = paper.push(batch.time_us, v["e_z"], v["xacc"], v["yacc"], v["zacc"], v["roll"],
                                     v["pitch"], v["yaw"])
-                if paper_t0 is None:
-                    ok = np.flatnonzero(np.isfinite(v["e_z"]))
-                    paper_t0 = float(batch.time_us[ok[0]]) if len(ok) else None
-                # on board it ran from take-off; here it starts at the hover, cold: its first
-                # PAPER_WARM_S are its warm-up, not a detection (README of the paper's network)
-                paper_fired.extend(float(t) for t in got
-                                   if paper_t0 is not None and t >= paper_t0 + PAPER_WARM_S * 1e6)
+                paper_fired.extend(float(t) for t in got)
             for seg in bsteps.push(batch):
                 if seg.start or not runs:  # the baseline's rule restarts with the detector's
                     runs.append(([], []))

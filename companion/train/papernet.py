@@ -16,13 +16,16 @@ What runs is what flew on the QDrone (``shared/paper/network/README.md``, ``mode
 - P > 0.5, held over the 1 kHz samples until the next step, through :class:`PaperFilter`.
 
 The state (h = 0, c uniform in [0, 0.01) from the seed; the README says only "small random")
-is set once and kept until :meth:`PaperDetector.reset`. A sample with a NaN or infinite input
-(no telemetry yet) is skipped: it neither fills the buffer nor counts in the filter. Feature
-arithmetic is float64, the network float32.
+is set once and kept until :meth:`PaperDetector.reset`. On board it ran from take-off; started
+cold at a hover (as evaluation starts it) it is erratic for 1-2 s (its README): ``warm_s``
+(:data:`WARM_S` in evaluation) leaves out its firings in that first stretch. A sample with a
+NaN or infinite input (no telemetry yet) is skipped: it neither fills the buffer nor counts in
+the filter. Feature arithmetic is float64, the network float32.
 """
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +39,7 @@ from companion.errors import ModelError
 
 __all__ = [
     "PAPER_NETWORK_DIR",
+    "WARM_S",
     "PaperDetector",
     "PaperFilter",
     "PaperLstm",
@@ -63,6 +67,9 @@ SIZES: Final = (2, 200, 100, 50, 1)  # inputs → LSTM → LSTM → dense ReLU �
 
 THRESHOLD: Final = 0.5
 FIRE_AFTER: Final = 50  # fires once more than this many positive samples have accumulated
+WARM_S: Final = 2.0
+"""The warm-up evaluation gives the network started cold at the hover: its firings in these
+first seconds are not detections."""
 RELEASE_AFTER: Final = 50  # ... and releases (and forgets them) after this many zeros in a row
 
 
@@ -253,10 +260,16 @@ class _Layer:
 class PaperDetector:
     """The paper's SDP network as a streaming detector over 1 kHz samples (see module doc)."""
 
-    def __init__(self, weights: PaperWeights, variant: Variant = "deployed", seed: int = 0) -> None:
+    def __init__(self, weights: PaperWeights, variant: Variant = "deployed", seed: int = 0,
+                 warm_s: float = 0.0) -> None:
         if variant not in ("deployed", "intended"):
             raise ValueError(f"variant {variant!r}: expected 'deployed' or 'intended'")
+        if not (math.isfinite(warm_s) and warm_s >= 0.0):
+            raise ValueError(f"warm_s={warm_s!r}: expected a duration of zero or more seconds")
         self.weights, self.variant, self.seed = weights, variant, seed
+        #: firings in the first ``warm_s`` after the first usable sample since a reset are not
+        #: reported (:data:`WARM_S`: from a cold state the network is erratic at first)
+        self.warm_s = warm_s
         self._l1, self._l2 = _Layer(weights.lstm1), _Layer(weights.lstm2)
         self._d1: F32 = np.zeros(weights.dense1_W.shape[1], np.float32)
         self._d2: F32 = np.zeros(1, np.float32)
@@ -274,6 +287,7 @@ class PaperDetector:
         self._count = 0
         self._p = 0.0  # the held P of the last step (none yet: not positive)
         self.filter = PaperFilter()
+        self._t0: float | None = None  # the first usable sample's time since the reset
 
     def step(self, e_z_scaled: float, norm_scaled: float) -> float:
         """One network step on one (scaled) input pair; returns P (model_classify.m)."""
@@ -306,6 +320,9 @@ class PaperDetector:
         ez = (ez - ez_lo) / (ez_hi - ez_lo) * 2.0 - 1.0  # minmaxscaler(x, params, -1, 1)
         norm = (norm - n_lo) / (n_hi - n_lo) * 2.0 - 1.0
         keep = np.isfinite(ez) & np.isfinite(norm)
+        if self._t0 is None and keep.any():
+            self._t0 = float(t[keep][0])
+        quiet_until = -math.inf if self._t0 is None else self._t0 + self.warm_s * 1e6
         fired: list[int] = []
         probs: list[float] = []
         s0, s1 = self._slots
@@ -318,7 +335,7 @@ class PaperDetector:
                               (s1[0] + s1[1] + s1[2] + s1[3] + s1[4]) / 5.0)
                 probs.append(p)
                 count = self._restart
-            if update(p > THRESHOLD):
+            if update(p > THRESHOLD) and ti >= quiet_until:
                 fired.append(int(ti))
         self._count, self._p = count, p
         return fired, np.asarray(probs, dtype=np.float32)
