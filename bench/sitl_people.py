@@ -20,8 +20,8 @@ the interaction, hover to ~12 s) with ``NAME.json`` beside it::
 ``score`` replays each tlog through :class:`~companion.interaction.DetectionPath` with
 :func:`companion.replay.replay` (what ``companion replay`` runs) and, on the same TID stream,
 a plain threshold on e_z (3 cm and the model card's baseline, held for the model's
-persistence) and the paper's own network (1 kHz, its first 2 s ignored as in
-``companion.train.evaluate.run_job``); scored with
+persistence) and the paper's own network (1 kHz, its warm-up ignored:
+``companion.train.papernet.WARM_S``); scored with
 :func:`companion.train.scoring.score_recording` (found: a detection in [start, end + 0.5 s]).
 
     .venv/bin/python bench/sitl_people.py record --out /tmp/sitl-people [--frame quad] [--seed 0]
