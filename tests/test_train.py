@@ -230,3 +230,18 @@ def test_the_recording_cache_gives_back_what_was_simulated(tmp_path: Path) -> No
     victim.write_bytes(b"not a cache entry")
     third = simulate_recordings(jobs, workers=1, cache=tmp_path)
     assert [np.array_equal(a.x, b.x) for a, b in zip(first, third, strict=True)] == [True, True]
+
+
+def test_a_wide_gain_spreads_the_crops_log_uniformly_and_the_default_keeps_ten_percent() -> None:
+    from companion.train.fit import TrainConfig, _batch
+
+    crops = [(np.full((20, 2), 100.0, np.float32), np.zeros(20, np.float32))] * 400
+    rng = np.random.default_rng(0)
+    feats = ("e_z", "tilt")
+    narrow = _batch(crops, 2, TrainConfig(isp="sdp", features=feats), rng)[0][:, 0, 0] / 100.0
+    wide = _batch(crops, 2, TrainConfig(isp="sdp", features=feats, gain=3.0), rng)[0][:, 0, 0] / 100.0
+    assert narrow.min() >= 0.9 - 1e-3 and narrow.max() <= 1.1 + 1e-3
+    assert wide.min() < 0.45 and wide.max() > 2.2
+    assert wide.min() >= 0.9 / 3 - 1e-3 and wide.max() <= 1.1 * 3 + 1e-3
+    # log-uniform: as many crops made gentler as made stronger
+    assert abs(np.mean(np.log(wide))) < 0.15

@@ -18,6 +18,7 @@ import datetime
 import hashlib
 import itertools
 import json
+import math
 import shlex
 import subprocess
 import sys
@@ -68,6 +69,8 @@ def register(sub: argparse._SubParsersAction[Any]) -> None:
     p.add_argument("--min-epochs", type=int, default=12)
     p.add_argument("--max-minutes", type=float, default=20.0, help="training budget (default 20)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--gain", type=float, default=1.0,
+                   help="augment each training crop by a gain log-uniform in [1/G, G] (default 1: none)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (default: every core)")
     p.add_argument("--jobs", type=int, default=0, help="simulation processes (default: every core)")
     p.add_argument("--search", action="store_true", help="train the paper's search space and print it")
@@ -194,7 +197,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
                           optimizer=args.optimizer, max_epochs=args.epochs, patience=args.patience,
                           min_epochs=min(args.min_epochs, args.epochs), lr=args.lr, lr_decay=0.95,
                           threads=max(0, args.threads),
-                          max_minutes=args.max_minutes, seed=args.seed)
+                          max_minutes=args.max_minutes, seed=args.seed, gain=args.gain)
+        if not (math.isfinite(cfg.gain) and cfg.gain >= 1.0):
+            print(f"error: --gain {args.gain!r}: expected 1 or more", file=sys.stderr)
+            return 2
         decimation = round(1000.0 / cfg.rate_hz)
         families = _families(args.families, args.exclude_family)
         pos, neg = recipes.scenarios(args.isp)

@@ -8,7 +8,8 @@ are per step (:func:`companion.train.data.targets`), the loss a binary cross-ent
 ``pos_weight`` on the positive steps.
 
 Augmentation (paper §4: a bias of 0.05 and Gaussian noise σ 0.0025, in normalised units), and
-a gain of 1 ± ``scale`` per crop (people differ by ±10 % in force, paper §3).
+a gain of 1 ± ``scale`` per crop (people differ by ±10 % in force, paper §3), and optionally a
+wider log-uniform ``gain``.
 
 After each epoch the validation recordings run whole, from zero state, through the decision
 rule at each of :data:`THRESHOLDS`, and are scored as the evaluation scores
@@ -65,6 +66,10 @@ class TrainConfig:
     bias: float = 0.05
     noise: float = 0.0025
     scale: float = 0.1
+    #: a wider gain, log-uniform in [1/gain, gain] per crop on top of ``scale`` (1: none): people
+    #: and airframes (through the TID) beyond the simulator's range, deeper or gentler, the
+    #: disturbances scaled with them
+    gain: float = 1.0
     real_repeat: int = 10
     from_start: float = 0.25  # share of crops that begin where the recording does (hover just declared)
     rate_hz: float = 100.0
@@ -232,6 +237,8 @@ def _batch(crops: list[tuple[NDArray[np.float32], NDArray[np.float32]]], n_in: i
     for i, (x, y) in enumerate(crops):
         n = len(x)
         gain = 1.0 + rng.uniform(-cfg.scale, cfg.scale)
+        if cfg.gain > 1.0:
+            gain *= math.exp(rng.uniform(-math.log(cfg.gain), math.log(cfg.gain)))
         aug = x * gain
         if rng.random() < 0.5:
             aug = aug + rng.uniform(-cfg.bias, cfg.bias, n_in) + rng.normal(0.0, cfg.noise, (n, n_in))
