@@ -35,7 +35,9 @@ that differ in kind (docs/simulator.md says why each exists):
 
 Outside ``classic``, a pull lasts 0.4–4 s (CDDP: 0.4–2 s each), draws the base down 5–25 cm
 (log-uniform; the force that takes is kept within a seventh to three times the nominal force),
-has a sideways part of up to 35 % and a physiological tremor of 6–11 Hz. (Shallower than 5 cm
+is pulled at 0–45° from the vertical (:data:`MAX_PULL_ANGLE`: a sideways part of up to 100 %,
+someone standing beside the drone rather than under it) and has a physiological tremor of
+6–11 Hz. (Shallower than 5 cm
 a pull is inside the real hover's own e_z spread, σ 2 cm: no detector can call it without
 calling the hover.)
 
@@ -64,12 +66,21 @@ from companion.profile import Loop
 from companion.sim.dynamics import Contact, discretise
 
 Array = NDArray[np.float64]
+
+MAX_PULL_ANGLE = math.radians(45.0)
+"""Outside ``classic``, a pull's angle from the vertical is drawn uniformly up to this: a person
+beside the drone, reaching up and across, pulls at up to 45°. (At the 35 % it was, about 19°,
+every network trained on these people learnt to veto a pull that tilts the drone: the blind
+judge's pulls that tilted the base 5-13° were missed at P 0.01 to 0.35, and the same networks
+gave them P 0.7 to 0.99 with the tilt and ‖a‖ clipped to the hover's.)"""
+
 InteractionKind = Literal["sdp", "cddp", "syt"]
 
 __all__ = [
     "BASE_ALTITUDE",
     "BASE_YAW",
     "FAMILIES",
+    "MAX_PULL_ANGLE",
     "OWN_FAMILIES",
     "Habits",
     "HandProfile",
@@ -265,7 +276,7 @@ def _draw_habits(rng: np.random.Generator, families: tuple[str, ...]) -> Habits 
         family=family, duration_s=log_u(0.4, 4.0), depth_m=log_u(0.05, 0.25),
         rise=float(u(0.1, 0.4)), fall=float(u(0.1, 0.45)), stage=float(u(0.15, 0.6)),
         stage_at=float(u(0.2, 0.55)), tremor=float(u(0.0, 0.08)), tremor_hz=float(u(6.0, 11.0)),
-        tremor_phase=float(u(0.0, 2.0 * math.pi)), lateral=float(u(0.0, 0.35)),
+        tremor_phase=float(u(0.0, 2.0 * math.pi)), lateral=math.tan(float(u(0.0, MAX_PULL_ANGLE))),
         lateral_azimuth=float(u(-math.pi, math.pi)), gap_s=float(u(0.2, 1.2)),
         second_scale=float(u(0.6, 1.3)), second_duration_scale=float(u(0.6, 1.5)),
         stiffness=log_u(15.0, 150.0), damping=float(u(1.0, 10.0)),
