@@ -4,6 +4,7 @@ train/evaluate options that keep a family out."""
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -166,3 +167,21 @@ def test_the_blind_judges_touches_are_simulated_unlabelled_and_its_pulls_labelle
     (it,) = r.interactions  # type: ignore[attr-defined]
     assert r.label.any() and it.person.habits.family == "blind"  # type: ignore[attr-defined]
     assert r.truth.e_z.max() > 0.02  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("family", ["trapezoid", "hand"])
+def test_people_pull_at_up_to_45_degrees_from_the_vertical_and_tilt_the_drone(family: str) -> None:
+    angles = []
+    for seed in range(40):
+        p = draw_person(np.random.default_rng(seed), PeopleConfig(families=(family,)))
+        h = hand_profile(p, "sdp", 1000.0, PeopleConfig(families=(family,)))
+        k = int(np.argmax(h.force_ned[:, 2]))
+        fn, fe, fd = h.force_ned[k]
+        angles.append(math.degrees(math.atan2(math.hypot(fn, fe), fd)))
+    a = np.array(angles)
+    assert a.max() <= 45.0 + 1e-6 and a.max() > 35.0 and a.min() < 10.0
+    # a pull at a steep angle tilts the drone as it holds its position against the sideways part
+    steep = int(np.argmax(a))
+    r = _pull(family, steep)
+    euler = r.truth.euler  # type: ignore[attr-defined]
+    assert np.max(np.abs(euler[:, 0]) + np.abs(euler[:, 1])) > 0.08  # a hover: 0.03
