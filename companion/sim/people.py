@@ -71,8 +71,8 @@ MAX_PULL_ANGLE = math.radians(45.0)
 """Outside ``classic``, a pull's angle from the vertical is drawn uniformly up to this: a person
 beside the drone, reaching up and across, pulls at up to 45°. (At the 35 % it was, about 19°,
 every network trained on these people learnt to veto a pull that tilts the drone: the blind
-judge's pulls that tilted the base 5-13° were missed at P 0.01 to 0.35, and the same networks
-gave them P 0.7 to 0.99 with the tilt and ‖a‖ clipped to the hover's.)"""
+judge's pulls that tilted the base 5-13° were missed at P 0.01 to 0.47, and the same networks
+gave most of them P 0.7 to 0.99 with the tilt and ‖a‖ clipped to the hover's: bench/veto.py.)"""
 
 InteractionKind = Literal["sdp", "cddp", "syt"]
 
