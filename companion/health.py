@@ -136,9 +136,40 @@ def _positive(text: str) -> float:
     return v
 
 
+def _hz(v: object) -> str:
+    return f"{v:g} Hz" if isinstance(v, int | float) and not isinstance(v, bool) else "? Hz"
+
+
+def stream_lines(record: Mapping[str, Any]) -> list[str]:
+    """One line per stream of a status record: the rate asked for, the rate delivered (on the
+    autopilot's clock) and what the detector needs, e.g. ``ATTITUDE: asked 250 Hz, delivered
+    131.2 Hz, needs 50 Hz``."""
+    streams = record.get("streams")
+    if not isinstance(streams, Mapping):
+        return []
+    out = []
+    for name, s in sorted(streams.items()):
+        if not isinstance(s, Mapping):
+            continue
+        need = s.get("needed_hz")
+        line = f"{name}: asked {_hz(s.get('asked_hz'))}, delivered {_hz(s.get('rate_hz'))}, " + (
+            "optional" if need is None else f"needs {_hz(need)}")
+        if s.get("missing"):
+            line += ", missing"
+        out.append(line)
+    return out
+
+
 def _cmd_health(args: argparse.Namespace) -> int:
     ok, line = check_status(args.status_file, args.max_age)
     print(line)
+    if args.streams:
+        try:
+            record = json.loads(Path(args.status_file).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            record = {}
+        for s in stream_lines(record if isinstance(record, dict) else {}):
+            print("  " + s)
     return 0 if ok else 1
 
 
@@ -152,6 +183,8 @@ def _arguments(p: argparse.ArgumentParser) -> None:
                         "$HANDOVER_STATUS_FILE or $RUNTIME_DIRECTORY when set)")
     p.add_argument("--max-age", type=_positive, default=5.0, metavar="S",
                    help="older than this many seconds is stale (default %(default)g)")
+    p.add_argument("--streams", action="store_true",
+                   help="also a line per stream: the rate asked for, delivered, and what the detector needs")
     p.set_defaults(func=_cmd_health)
 
 

@@ -157,16 +157,52 @@ fraction of the frames sent that were lost, the fraction of the bytes received t
 part of a valid frame (corrupt frames and garbage), and the fraction of the frames that came
 twice or out of order."""
 SLOW_FRACTION = 0.5
-"""A stream measured below this fraction of the rate asked for is *slow*: asked for again (the
-request or its ACK may have been lost; MAVLink's ACK does not say which stream it answers), and
-a required one keeps the service from releasing (a detector fed telemetry at a tenth of its rate
-sees an interpolated, lagging signal, not the one it was trained on). Loss of 30 % still passes."""
+"""A stream with no floor of its own (:attr:`StreamRequest.min_hz`) is *slow* below this fraction
+of the rate asked for: asked for again (the request or its ACK may have been lost; MAVLink's ACK
+does not say which stream it answers), and a required one keeps the service from releasing (a
+detector fed telemetry at a tenth of its rate sees an interpolated, lagging signal, not the one
+it was trained on). Loss of 30 % still passes."""
+RECOVER_FACTOR = 1.1
+"""A slow stream is slow until it is measured at this factor times its floor (never above the
+rate asked for): a rate wavering about the floor does not flip the service in and out of ready."""
+CLOCK_STEP_MAX_S = 1.0
+"""Rates are measured on the autopilot's clock (each message's own ``time_boot_ms`` or
+``time_usec``) over the consecutive messages whose stamps step forward by at most this: a
+stamp going back (a reboot, a wrap) or jumping (a clock switched to GPS time) starts again."""
 _QUALITY_MIN_FRAMES = 50  # fewer frames in a window than this: too few to judge
 
 
 def _check_id(name: str, value: int) -> None:
     if not 0 <= value <= 255:
         raise ValueError(f"{name}={value}: expected an integer in 0..255")
+
+
+def _stamp_s(m: object) -> float | None:
+    """A message's own time on the autopilot's clock, in seconds (None: it has none)."""
+    ms = getattr(m, "time_boot_ms", None)
+    if ms is not None:
+        return float(ms) / 1e3
+    us = getattr(m, "time_usec", None)
+    return None if us is None else float(us) / 1e6
+
+
+def _rate_of(window: deque[tuple[float, float | None]], span_s: float) -> float:
+    """The rate of the messages in ``window`` (``(arrival, stamp)``, the last ``span_s`` of
+    arrivals): over the run of stamps at its end that step forward by 0 to
+    :data:`CLOCK_STEP_MAX_S`, (n − 1) / their stamps' span, when that run holds 3 or more;
+    else the arrivals counted over ``span_s`` (unstamped messages, a fresh reboot)."""
+    n = len(window)
+    if n >= 3:
+        last = window[-1][1]
+        i, t = n - 1, last
+        while i > 0 and t is not None:
+            prev = window[i - 1][1]
+            if prev is None or not 0.0 <= t - prev <= CLOCK_STEP_MAX_S:
+                break
+            i, t = i - 1, prev
+        if last is not None and t is not None and n - i >= 3 and last > t:
+            return (n - i - 1) / (last - t)
+    return n / span_s
 
 
 def _to_pymavlink(message: Message) -> Any:
@@ -928,6 +964,18 @@ class StreamRequest:
     name: str
     rate_hz: float
     required: bool = True
+    min_hz: float | None = None  # the least rate the consumer can use; None: SLOW_FRACTION of rate_hz
+
+    @property
+    def floor_hz(self) -> float:
+        """Under this measured rate the stream is slow (asked for again; a required one blocks
+        a release)."""
+        return self.min_hz if self.min_hz is not None else SLOW_FRACTION * self.rate_hz
+
+    @property
+    def recover_hz(self) -> float:
+        """A slow stream is no longer slow at this measured rate (:data:`RECOVER_FACTOR`)."""
+        return min(RECOVER_FACTOR * self.floor_hz, max(self.floor_hz, 0.95 * self.rate_hz))
 
 
 @dataclass(frozen=True, slots=True)
@@ -987,7 +1035,8 @@ class StreamHealth:
     """What the link measures of one stream."""
 
     request: StreamRequest
-    rate_hz: float = 0.0  # measured over the last window
+    rate_hz: float = 0.0  # measured over the last window, on the autopilot's clock where stamped
+    slow: bool = True  # under its floor (and not yet back above RECOVER_FACTOR of it)
     last_mono: float | None = None  # monotonic time of the last message
     requests: int = 0  # SET_MESSAGE_INTERVAL sent
     requested_mono: float | None = None
@@ -1038,8 +1087,10 @@ class Link:
         self._pending: dict[int, asyncio.Future[CommandAck]] = {}
         self._locks: dict[int, asyncio.Lock] = {}
         self._task: asyncio.Task[None] | None = None
-        # arrival times of each stream's messages over the last rate_span_s (the measured rate)
-        self._window: dict[int, deque[float]] = {s.msg_id: deque() for s in config.streams}
+        # each stream's messages over the last rate_span_s (the measured rate): (arrival on the
+        # monotonic clock, the message's own stamp in seconds on the autopilot's clock or None)
+        self._window: dict[int, deque[tuple[float, float | None]]] = {
+            s.msg_id: deque() for s in config.streams}
         self._other_senders: set[tuple[int, int, object]] = set()  # (system, component, address)
         self._peer: object = None  # UDP: the bound autopilot's address (None: not known yet, or lost)
         self.tap: list[bytes] | None = None
@@ -1263,7 +1314,7 @@ class Link:
             h = self.streams[msg_id]
             h.last_mono = now
             h.count += 1
-            self._window[msg_id].append(now)
+            self._window[msg_id].append((now, _stamp_s(m)))
         if self._listener is not None:
             self._batch.append((now, rx))
             return True
@@ -1505,25 +1556,36 @@ class Link:
         return max(2.0, 2 * self.config.stream_check_s)
 
     def rate_hz(self, msg_id: int) -> float:
-        """A stream's rate now: its messages over the last :attr:`rate_span_s` (0 for a stream
-        not asked for). Also kept in its :class:`StreamHealth` for the reports."""
+        """A stream's rate now, from its messages that arrived over the last :attr:`rate_span_s`
+        (0 for a stream not asked for): on the autopilot's clock where they carry a stamp
+        (:func:`_rate_of`), so an autopilot whose simulation runs slower than the wall clock
+        (a lockstep SITL on a busy machine) is measured at the rate it sends in its own time.
+        Kept in its :class:`StreamHealth` with the hysteresis of ``slow``."""
         w = self._window.get(msg_id)
         if w is None:
             return 0.0
         span = self.rate_span_s
         old = asyncio.get_running_loop().time() - span
-        while w and w[0] < old:
+        while w and w[0][0] < old:
             w.popleft()
-        rate = len(w) / span
-        self.streams[msg_id].rate_hz = rate
+        rate = _rate_of(w, span)
+        h = self.streams[msg_id]
+        h.rate_hz = rate
+        r = h.request
+        h.slow = rate < (r.recover_hz if h.slow else r.floor_hz)
         return rate
 
     def slow_streams(self) -> list[StreamHealth]:
-        """The required streams arriving at less than :data:`SLOW_FRACTION` of the rate asked
-        for, measured now (the link asks for them again; the service releases nothing meanwhile)."""
-        return [h for msg_id, h in self.streams.items()
-                if h.request.required and h.request.rate_hz > 0
-                and self.rate_hz(msg_id) < SLOW_FRACTION * h.request.rate_hz]
+        """The required streams under their floor (:attr:`StreamRequest.floor_hz`), measured
+        now, with hysteresis (:data:`RECOVER_FACTOR`): the link asks for them again; the
+        service releases nothing meanwhile."""
+        out = []
+        for msg_id, h in self.streams.items():
+            if h.request.required and h.request.rate_hz > 0:
+                self.rate_hz(msg_id)
+                if h.slow:
+                    out.append(h)
+        return out
 
     async def _watch(self) -> None:
         cfg = self.config
@@ -1542,7 +1604,7 @@ class Link:
             for msg_id, h in self.streams.items():
                 s = h.request
                 judged = h.requested_mono is not None and now - h.requested_mono > cfg.stream_grace_s
-                if h.requested_mono is None or (judged and h.rate_hz < SLOW_FRACTION * s.rate_hz):
+                if h.requested_mono is None or (judged and h.slow):
                     asks.append(s)
                 silent = h.last_mono is None or now - h.last_mono > cfg.stream_missing_s
                 if judged and silent and not h.missing and h.requests >= 2:

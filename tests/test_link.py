@@ -14,6 +14,7 @@ import pytest
 
 from companion.errors import LinkError
 from companion.link import (
+    RECOVER_FACTOR,
     CommandResult,
     Encoder,
     Link,
@@ -332,6 +333,25 @@ def test_a_burst_sent_while_the_process_is_held_up_is_not_dropped_by_the_kernel(
     asyncio.run(main())
 
 
+class _Clock:
+    """An autopilot's boot clock for a scripted peer: stamps advance by ``1 / hz`` of its own
+    time per message, whatever the wall clock does."""
+
+    def __init__(self) -> None:
+        self.ms = 1000.0
+
+    async def attitude_at(self, peer: Peer, hz: float, seconds: float, *,
+                          wall_hz: float | None = None) -> None:
+        """``hz`` messages per second of the autopilot's time, sent at ``wall_hz`` per wall
+        second (default ``hz``: an autopilot keeping time with the wall)."""
+        for i in range(int((wall_hz or hz) * seconds)):
+            self.ms += 1000.0 / hz
+            if i % 20 == 0:
+                await peer.send(HB)
+            await peer.send(Attitude(int(self.ms), 0, 0, 0, 0, 0, 0))
+            await asyncio.sleep(1 / (wall_hz or hz))
+
+
 def test_a_stream_under_half_its_rate_is_slow_until_it_comes_at_its_rate() -> None:
     streams = (StreamRequest(30, "ATTITUDE", 100.0),
                StreamRequest(36, "SERVO_OUTPUT_RAW", 50.0, required=False))
@@ -339,16 +359,57 @@ def test_a_stream_under_half_its_rate_is_slow_until_it_comes_at_its_rate() -> No
     async def body(link: Link, peer: Peer) -> None:
         await peer.send(HB)
         await _until(lambda: link.connected)
-
-        async def attitude_at(hz: float, seconds: float) -> None:
-            for i in range(int(hz * seconds)):
-                await peer.send(HB if i % 20 == 0 else Attitude(i, 0, 0, 0, 0, 0, 0))
-                await asyncio.sleep(1 / hz)
-
-        await attitude_at(20, 2.5)  # a fifth of the rate asked for
+        clock = _Clock()
+        await clock.attitude_at(peer, 20, 2.5)  # a fifth of the rate asked for
         assert [h.request.name for h in link.slow_streams()] == ["ATTITUDE"]  # the optional one is not
-        assert link.rate_hz(30) == pytest.approx(20, abs=6)
-        await attitude_at(100, 2.5)  # (sleep's granularity: a little under 100 Hz)
+        assert link.rate_hz(30) == pytest.approx(20, abs=2)
+        await clock.attitude_at(peer, 100, 2.5)
+        assert link.slow_streams() == []
+
+    asyncio.run(_with_link(body, streams=streams))
+
+
+def test_rates_are_measured_on_the_autopilots_clock_not_the_wall_clock() -> None:
+    """A lockstep SITL on a busy machine runs its simulation at half the wall clock: it sends
+    250 Hz of its own time, 125 messages a wall second. That is the rate it was asked for, and
+    the stream is not slow; a stream really sent at 125 Hz of its own time is measured so."""
+    streams = (StreamRequest(30, "ATTITUDE", 250.0),)
+
+    async def body(link: Link, peer: Peer) -> None:
+        await peer.send(HB)
+        await _until(lambda: link.connected)
+        clock = _Clock()
+        await clock.attitude_at(peer, 250, 2.5, wall_hz=125)
+        assert link.rate_hz(30) == pytest.approx(250, rel=0.05)
+        assert link.slow_streams() == []
+        await clock.attitude_at(peer, 100, 2.5)  # 100 Hz on both clocks: under half the 250 asked
+        assert link.rate_hz(30) == pytest.approx(100, rel=0.05)
+        assert [h.request.name for h in link.slow_streams()] == ["ATTITUDE"]
+
+    asyncio.run(_with_link(body, streams=streams))
+
+
+def test_a_rate_wavering_about_its_floor_stays_slow_until_it_is_clearly_back() -> None:
+    """The floor is what the consumer needs (``min_hz``), with hysteresis: once under it, the
+    stream is slow until it is measured at :data:`RECOVER_FACTOR` of it; once back, a dip to just
+    above the floor is not slow."""
+    floor = 50.0
+    streams = (StreamRequest(30, "ATTITUDE", 250.0, min_hz=floor),)
+    assert streams[0].floor_hz == floor and streams[0].recover_hz == pytest.approx(RECOVER_FACTOR * floor)
+
+    async def body(link: Link, peer: Peer) -> None:
+        await peer.send(HB)
+        await _until(lambda: link.connected)
+        clock = _Clock()
+        await clock.attitude_at(peer, 120, 2.5)  # far under the 250 asked, far over the floor
+        assert link.slow_streams() == []
+        await clock.attitude_at(peer, 40, 2.5)
+        assert link.slow_streams() != []
+        await clock.attitude_at(peer, 52, 2.5)  # over the floor, under its recovery
+        assert link.slow_streams() != []
+        await clock.attitude_at(peer, 70, 2.5)
+        assert link.slow_streams() == []
+        await clock.attitude_at(peer, 52, 2.5)  # the same 52 Hz, from above: not slow
         assert link.slow_streams() == []
 
     asyncio.run(_with_link(body, streams=streams))
