@@ -41,6 +41,29 @@ TARGET_TRUST_M = 2.0
 """A streamed altitude target farther than this from the vehicle is ignored (no person draws a
 hovering drone 2 m from its target; a stale or placeholder target does)."""
 
+TARGET_MOVE_M = 0.05
+"""A streamed position target that moves farther than this (any axis) from where it was when
+hover was declared is a commanded move (a ground station's go-to, a mission, a pilot's stick in
+a mode that streams its target): no person can move the autopilot's target, so the hover's
+references are dropped until the vehicle has settled again. Measured on ArduCopter SITL: a
+GUIDED descent from 5 m to 0.7 m, with the latched altitude as e_z's reference, read as a pull
+and released the payload."""
+
+HOVER_AT_TARGET_M = 0.15
+"""Where the autopilot streams a trusted altitude target, a sample counts towards hover only
+within this of it: a vehicle still creeping into a commanded height (slower than the
+profile's speed limit) is not hovering yet. Measured on ArduCopter SITL: hover declared during
+the last metre of a GUIDED climb, and the climb's end (the vehicle below its target, rising
+back with thrust raised: a pull letting go) read as a pull."""
+
+SETTLED_Z_M = 0.03
+SETTLED_ACC_M_S2 = 0.03
+"""Hover is declared only over a window whose halves agree to these (altitude, vertical
+acceleration): measured on ArduCopter SITL, a window that still held the last second of a
+GUIDED climb's deceleration latched a vertical-acceleration reference of 0.16 m/s² instead of
+about 0, which the quad's TID (an integrating cascade mapped onto a PD) turned into 2.9 m/s² of
+‖a‖ for as long as the hover lasted."""
+
 PHYSICAL = ("e_z", "acc_norm", "tilt", "roll", "pitch", "yaw", "xacc", "yacc", "zacc", "yaw_out")
 DERIVATIVES = ("e_z_rate", "e_z_acc", "roll_rate", "pitch_rate", "yaw_rate")
 
@@ -126,9 +149,11 @@ _OUTPUTS = ("e_z", "e_z_rate", "e_z_acc", "acc_norm", "tilt", "roll", "pitch", "
 class HoverLatch:
     """Declares hover and latches the references (altitude, yaw, yaw output).
 
-    Hover: horizontal and vertical speed below ``max_speed_m_s`` and tilt below
-    ``max_tilt_deg`` continuously for ``hover_settle_s``. The latch holds until :meth:`reset`
-    (the service resets it when it leaves hover on purpose, after a release).
+    Hover: horizontal and vertical speed below ``max_speed_m_s``, tilt below ``max_tilt_deg``
+    and, where a trusted altitude target is streamed, within :data:`HOVER_AT_TARGET_M` of it,
+    continuously for ``hover_settle_s``. The latch holds until :meth:`reset` (the service
+    resets it when it leaves hover on purpose, after a release) or until the streamed target
+    moves (:meth:`commanded`).
     """
 
     def __init__(self, safety: Safety, motors: Motors, rate_hz: float) -> None:
@@ -142,11 +167,32 @@ class HoverLatch:
         self._acc_d: deque[float] = deque(maxlen=self.window)
         self.refs = References()
         self.declared_at_us: float | None = None
+        # the streamed position target (x, y, z) when hover was declared, or when one first came
+        self._target: tuple[float, float, float] | None = None
 
     def reset(self) -> None:
         self.restart_window()
         self.refs = References()
         self.declared_at_us = None
+        self._target = None
+
+    def commanded(self, batch: AlignedBatch) -> int | None:
+        """While hovering: the index of the first sample whose streamed position target has
+        moved more than :data:`TARGET_MOVE_M` from the one at the declaration (None: it has
+        not, or no target is streamed). A target that first comes after the declaration is the
+        one compared with from then on."""
+        if not self.hovering:
+            return None
+        f = batch.fields
+        t = np.column_stack([f["target_x"], f["target_y"], f["target_z"]])
+        finite = np.flatnonzero(np.isfinite(t).all(axis=1))
+        if not len(finite):
+            return None
+        if self._target is None:
+            self._target = (float(t[finite[0], 0]), float(t[finite[0], 1]), float(t[finite[0], 2]))
+        moved = np.abs(t[finite] - np.asarray(self._target)).max(axis=1) > TARGET_MOVE_M
+        hits = finite[moved]
+        return int(hits[0]) if len(hits) else None
 
     def restart_window(self) -> None:
         """Forget the samples counted so far (after a gap: the settle time must be continuous)."""
@@ -160,6 +206,19 @@ class HoverLatch:
     def hovering(self) -> bool:
         return self.declared_at_us is not None
 
+    def _stationary(self) -> bool:
+        """The window's two halves agree: mean altitude within :data:`SETTLED_Z_M`, mean
+        vertical acceleration within :data:`SETTLED_ACC_M_S2`. A vehicle easing into a hover
+        is slow well before it has stopped, and the references latched then are the
+        manoeuvre's, not the hover's (its vertical acceleration's mean is the accelerometer
+        bias the TID takes the hover's deviations from)."""
+        h = self.window // 2
+        if h < 1:
+            return True
+        z, a = np.asarray(self._z), np.asarray(self._acc_d)
+        return bool(abs(z[:h].mean() - z[h:].mean()) <= SETTLED_Z_M
+                    and abs(a[:h].mean() - a[h:].mean()) <= SETTLED_ACC_M_S2)
+
     def update(self, batch: AlignedBatch) -> int | None:
         """Feed a batch; the index in it where hover was declared, if it was declared now."""
         if self.hovering:
@@ -168,6 +227,8 @@ class HoverLatch:
         speed = np.sqrt(f["vx"] ** 2 + f["vy"] ** 2 + f["vz"] ** 2)
         acc_d, acc, eta = vertical_features(f["xacc"], f["yacc"], f["zacc"], f["roll"], f["pitch"])
         ok = (speed <= self.safety.max_speed_m_s) & (eta <= math.radians(self.safety.max_tilt_deg))
+        off = np.abs(f["z"] - f["target_z"])  # NaN without a target: no constraint
+        ok &= ~((off <= TARGET_TRUST_M) & (off > HOVER_AT_TARGET_M))
         yaw_out = yaw_output(batch, self.motors)
         for i in range(len(batch)):
             if not ok[i]:
@@ -179,6 +240,13 @@ class HoverLatch:
             self._acc.append(float(acc[i]))
             self._acc_d.append(float(acc_d[i]))
             if len(self._z) == self.window:
+                if not self._stationary():
+                    # still settling (the tail of a take-off or a commanded move): drop the
+                    # older half and judge again once the window is whole
+                    for q in (self._z, self._yaw, self._out, self._acc, self._acc_d):
+                        for _ in range(self.window // 2):
+                            q.popleft()
+                    continue
                 yaws = np.unwrap(np.asarray(self._yaw))
                 out = np.asarray(self._out)
                 self.refs = References(
@@ -192,5 +260,7 @@ class HoverLatch:
                     e_z_acc=float(np.mean(self._acc_d)),
                 )
                 self.declared_at_us = float(batch.time_us[i])
+                tx, ty, tz = (float(f[k][i]) for k in ("target_x", "target_y", "target_z"))
+                self._target = (tx, ty, tz) if math.isfinite(tx + ty + tz) else None
                 return i
         return None

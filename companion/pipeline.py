@@ -88,6 +88,7 @@ class FeaturePipeline:
         self.hover = HoverLatch(self.airframe.safety, self.airframe.motors, self.rate_hz)
         self._armed: dict[str, bool] = dict.fromkeys(FEATURES, False)
         self._reboots_seen = 0
+        self.commanded_moves = 0  # hover references dropped because the autopilot's target moved
 
     @property
     def tid_names(self) -> tuple[str, ...]:
@@ -112,12 +113,25 @@ class FeaturePipeline:
                     # alone keeps the latched hover references
                     self._reboots_seen = self.aligner.stats.reboots
                     self.hover.reset()
+            moved = self.hover.commanded(batch)
+            if moved is not None:
+                # a commanded move: the samples before it keep the references, then hover
+                # must be declared again once the vehicle has settled where it was sent
+                if moved:
+                    out.append(self._process(_slice(batch, 0, moved), self.hover.refs))
+                    batch = _slice(batch, moved, len(batch))
+                self.hover.reset()
+                self.commanded_moves += 1
             if not self.hover.hovering:
                 before = self.hover.refs
                 i = self.hover.update(batch)
                 if i is not None:  # samples up to the declaration keep the old references
                     out.append(self._process(_slice(batch, 0, i + 1), before))
                     batch = _slice(batch, i + 1, len(batch))
+                    # new references: every TID filter starts again from the hover's value,
+                    # not from the state a take-off or a commanded move left in it (its slow
+                    # poles would carry a metre's move into the hover for seconds)
+                    self._armed = dict.fromkeys(FEATURES, False)
             if len(batch):
                 out.append(self._process(batch, self.hover.refs))
         return out

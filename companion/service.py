@@ -22,11 +22,12 @@ States, each change an event::
 Safety gate, checked at the detection, before any command: armed; in a mode the profile
 allows; above its minimum height; hovering when the interaction began (speed and tilt inside
 the profile's limits for its settle time, at the detection's onset: a pull itself moves the
-vehicle); every required stream fresh and at least half the rate asked for (a lost request
-leaves a stream at the autopilot's default rate, where the detector would see an interpolated,
-lagging signal), and a HEARTBEAT within 3.5 s (the armed state and the mode are its); the link
-up; detection enabled; the payload held. A failed check is an event naming it, and nothing is
-sent. The same telemetry checks keep the service from becoming ready.
+vehicle); every required stream fresh and at the rate the detector needs, measured on the
+autopilot's clock (a lost request leaves a stream at the autopilot's default rate, where the
+detector would see an interpolated, lagging signal), and a HEARTBEAT within 3.5 s (the armed
+state and the mode are its); the link up; detection enabled; the payload held. A failed check is
+an event naming it, and nothing is sent. The same telemetry checks keep the service from
+becoming ready.
 
 Choices (documented, not accidental): a hold that the autopilot does not acknowledge aborts the
 handover (no release without a hold); a release that fails is retried ``release_attempts``
@@ -126,6 +127,17 @@ SUPERVISOR_LATE_S = 0.05
 the loop: while telemetry flows the service pulls at least every 50 ms anyway, and each
 wake-up of its own costs this machine about 200 µs of CPU however little it does
 (bench/wakeups.py)."""
+NEED_FRACTION = 0.5
+"""A required stream (ATTITUDE, LOCAL_POSITION_NED, HIGHRES_IMU) must arrive at least at this
+fraction of the detector networks' step rate (the models' ``rate_hz``: 100 Hz for the shipped
+ones), measured on the autopilot's clock, for the service to be ready: under it most of the
+networks' steps would see no new sample of it, only the resampler's interpolation. It is what
+the detector needs, not a fraction of what was asked: ArduCopter sends ATTITUDE at ~130 Hz when
+250 Hz is asked, and is fine. Where a profile asks for less than twice that, the floor is
+:data:`ASKED_FRACTION` of its ask."""
+ASKED_FRACTION = 0.5
+"""The floor's cap, as a fraction of the rate a profile asks for: a link losing 30 % of its
+frames still carries a release (tests/test_faults.py)."""
 READ_MARGIN_S = 0.002
 """Paced reads resume this long before the earliest the next pull's data can be read."""
 _PACED_STATES = frozenset({"on_ground", "airborne", "hover_settling", "ready"})
@@ -166,14 +178,27 @@ class ServiceConfig:
     # installed, numpy below) or "numpy" (every chunk; 30-40 MB less resident memory)
     network: Runtime = "auto"
 
+    @property
+    def stream_need_hz(self) -> float:
+        """What the detector needs of each required stream: :data:`NEED_FRACTION` of the
+        fastest model's step rate."""
+        return NEED_FRACTION * max((m.card.rate_hz for m in self.models), default=0.0)
+
     def link_config(self) -> LinkConfig:
         if self.link is not None:
             return self.link
         s = self.airframe.streams
+        need = self.stream_need_hz
+
+        def floor(asked: float) -> float | None:
+            return min(need, ASKED_FRACTION * asked) if need > 0 else None
+
         streams = tuple(r for r in (
-            StreamRequest(MSG_ID_ATTITUDE, "ATTITUDE", s.attitude_hz),
-            StreamRequest(MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED", s.local_position_ned_hz),
-            StreamRequest(MSG_ID_HIGHRES_IMU, "HIGHRES_IMU", s.highres_imu_hz),
+            StreamRequest(MSG_ID_ATTITUDE, "ATTITUDE", s.attitude_hz, min_hz=floor(s.attitude_hz)),
+            StreamRequest(MSG_ID_LOCAL_POSITION_NED, "LOCAL_POSITION_NED", s.local_position_ned_hz,
+                          min_hz=floor(s.local_position_ned_hz)),
+            StreamRequest(MSG_ID_HIGHRES_IMU, "HIGHRES_IMU", s.highres_imu_hz,
+                          min_hz=floor(s.highres_imu_hz)),
             StreamRequest(MSG_ID_SERVO_OUTPUT_RAW, "SERVO_OUTPUT_RAW", s.servo_output_raw_hz, required=False),
             StreamRequest(MSG_ID_POSITION_TARGET_LOCAL_NED, "POSITION_TARGET_LOCAL_NED",
                           s.position_target_local_ned_hz, required=False),
@@ -257,6 +282,7 @@ class Service:
         self._regrab = asyncio.Event()
         self._found_mono = math.nan
         self._reboots = 0
+        self._commanded_moves = 0
         self.handovers = 0  # completed: released and control given back
         self._hold_mode: str | None = None
         self._log_lock = threading.Lock()  # the events thread and the shutdown path both write
@@ -530,12 +556,12 @@ class Service:
         return failed
 
     def _telemetry_slow(self) -> list[str]:
-        """Each required stream under half its requested rate, with both rates
-        (:data:`~companion.link.SLOW_FRACTION`: a lost request or ACK, or an autopilot port
-        that cannot send that much). With :meth:`_telemetry_stale`: why the telemetry cannot
-        carry a release now."""
-        return [f"{h.request.name} at {h.rate_hz:.0f} Hz, under half the {h.request.rate_hz:g} Hz asked"
-                for h in self.link.slow_streams()]
+        """Each required stream under what the detector needs (:data:`NEED_FRACTION`; a lost
+        request or ACK, or an autopilot port that cannot send that much), measured on the
+        autopilot's clock, with hysteresis (:data:`~companion.link.RECOVER_FACTOR`). With
+        :meth:`_telemetry_stale`: why the telemetry cannot carry a release now."""
+        return [f"{h.request.name} at {h.rate_hz:.0f} Hz, under the {h.request.floor_hz:g} Hz needed "
+                f"({h.request.rate_hz:g} asked)" for h in self.link.slow_streams()]
 
     def _telemetry_stale(self) -> list[str]:
         """The link down, the HEARTBEAT stale, a required stream silent for a second: what the
@@ -639,7 +665,10 @@ class Service:
         if self.state == "ready" and slow:
             self._set_state("hover_settling", "telemetry: " + ", ".join(slow))
         if self.state == "ready" and not self.path.hovering:
-            self._set_state("hover_settling", "hover references lost")
+            moves = self.path.pipeline.commanded_moves
+            self._set_state("hover_settling", "the autopilot's target moved: a commanded move"
+                            if moves != self._commanded_moves else "hover references lost")
+        self._commanded_moves = self.path.pipeline.commanded_moves
         airborne = v.armed and v.height_m >= s.min_height_m
         if not airborne:
             self._set_state("on_ground", "disarmed" if not v.armed else
@@ -660,8 +689,10 @@ class Service:
             return None if h.last_mono is None else round(now - h.last_mono, 3)
 
         hb = self.vehicle.last.get(MSG_ID_HEARTBEAT)
-        return {"streams": {h.request.name: {"rate_hz": round(h.rate_hz, 1), "age_s": age(h),
-                                              "missing": h.missing}
+        return {"streams": {h.request.name: {"rate_hz": round(h.rate_hz, 1), "asked_hz": h.request.rate_hz,
+                                              "needed_hz": round(h.request.floor_hz, 1)
+                                              if h.request.required else None,
+                                              "age_s": age(h), "missing": h.missing}
                             for h in self.link.streams.values()},
                 "heartbeat_age_s": None if hb is None else round(now - hb, 3)}
 

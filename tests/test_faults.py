@@ -395,7 +395,10 @@ def test_a_stream_slower_than_asked_keeps_the_release_disabled_and_says_which(tm
     nothing_released("capped", slow)
     health = slow.kinds("health")
     assert [e["detail"]["telemetry"] for e in health] == ["unhealthy"], health
-    assert health[0]["detail"]["problems"] == ["ATTITUDE at 20 Hz, under half the 250 Hz asked"], health
+    # the floor is what the 100 Hz detector needs, not a fraction of the 250 Hz asked
+    problems = health[0]["detail"]["problems"]
+    assert problems == ["ATTITUDE at 20 Hz, under the 50 Hz needed (250 asked)"], health
+    assert health[0]["detail"]["streams"]["ATTITUDE"]["needed_hz"] == 50.0
     assert health[0]["detail"]["streams"]["ATTITUDE"]["rate_hz"] == pytest.approx(20.0, abs=3.0)
     # the link asked again (the request or its ACK may have been lost), every few seconds
     asked = [d for d in notices(slow, "rate_requested") if d["stream"] == "ATTITUDE"]

@@ -128,6 +128,44 @@ def test_hover_latch_declares_after_settle_time_and_latches_mean_altitude() -> N
     assert latch.refs.z_ned == pytest.approx(-1.5) and latch.refs.yaw == pytest.approx(0.25)
 
 
+def test_a_moved_position_target_is_a_commanded_move_and_a_still_one_is_not() -> None:
+    """Hover declared with ArduCopter's (0, 0, 0) placeholder target: the same target after is
+    no move, nor a target within 5 cm of it (the service's own hold at the onset); a ground
+    station's go-to 1.5 m down is, from its first sample; a target that first comes after the
+    declaration is the one compared with from then on."""
+    rate = 1000.0
+    n = int(BASE.safety.hover_settle_s * rate)
+    latch = HoverLatch(BASE.safety, BASE.motors, rate)
+    assert latch.commanded(batch(z=-5.0, target_z=-3.5)) is None  # not hovering: nothing to drop
+    latch.update(batch(n=n, z=-5.0, target_x=0.0, target_y=0.0, target_z=0.0))
+    assert latch.hovering
+    assert latch.commanded(batch(n=50, z=-4.9, target_x=0.0, target_y=0.0, target_z=0.0)) is None
+    assert latch.commanded(batch(n=50, z=-4.9, target_x=0.03, target_y=-0.04, target_z=0.0)) is None
+    go = batch(n=50, z=-5.0, target_x=0.0, target_y=0.0, target_z=0.0)
+    go.fields["target_z"][20:] = -3.5
+    assert latch.commanded(go) == 20
+    late = HoverLatch(BASE.safety, BASE.motors, rate)  # no target stream when hover was declared
+    late.update(batch(n=n, z=-5.0))
+    assert late.commanded(batch(n=50, z=-5.0)) is None
+    assert late.commanded(batch(n=50, z=-5.0, target_x=1.0, target_y=2.0, target_z=-5.0)) is None
+    assert late.commanded(batch(n=50, z=-5.0, target_x=1.0, target_y=2.2, target_z=-5.0)) == 0
+    late.reset()
+    assert not late.hovering and late.commanded(batch(n=50, target_x=9.0, target_y=9.0, target_z=9.0)) is None
+
+
+def test_hover_is_not_declared_while_the_vehicle_creeps_into_its_target() -> None:
+    """Slow and level, but 30 cm under its streamed target (the end of a commanded climb): no
+    hover; within 15 cm of it: hover. A placeholder target metres away constrains nothing."""
+    rate = 1000.0
+    n = int(BASE.safety.hover_settle_s * rate)
+    latch = HoverLatch(BASE.safety, BASE.motors, rate)
+    latch.update(batch(n=n + 10, z=-4.7, vz=-0.1, target_x=0.0, target_y=0.0, target_z=-5.0))
+    assert not latch.hovering
+    assert latch.update(batch(n=n, z=-4.9, target_x=0.0, target_y=0.0, target_z=-5.0)) == n - 1
+    placeholder = HoverLatch(BASE.safety, BASE.motors, rate)
+    assert placeholder.update(batch(n=n, z=-4.7, target_x=0.0, target_y=0.0, target_z=0.0)) == n - 1
+
+
 def test_a_servo_stream_that_starts_late_still_gives_the_yaw_output_reference() -> None:
     rate = 1000.0
     n = int(BASE.safety.hover_settle_s * rate)
