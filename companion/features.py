@@ -57,12 +57,14 @@ the last metre of a GUIDED climb, and the climb's end (the vehicle below its tar
 back with thrust raised: a pull letting go) read as a pull."""
 
 SETTLED_Z_M = 0.03
-SETTLED_ACC_M_S2 = 0.03
-"""Hover is declared only over a window whose halves agree to these (altitude, vertical
-acceleration): measured on ArduCopter SITL, a window that still held the last second of a
-GUIDED climb's deceleration latched a vertical-acceleration reference of 0.16 m/s² instead of
-about 0, which the quad's TID (an integrating cascade mapped onto a PD) turned into 2.9 m/s² of
-‖a‖ for as long as the hover lasted."""
+"""Hover is declared only over a window whose halves' mean altitudes agree to this: a vehicle
+easing into a hover is slow well before it has stopped. Measured on ArduCopter SITL: a window
+that still held the last second of a GUIDED climb latched a vertical-acceleration reference
+of 0.16 m/s² instead of about 0, which the quad's TID (an integrating cascade mapped onto a PD)
+turned into 2.9 m/s² of ‖a‖ for as long as the hover lasted. (The simulator's hovering base
+differs by 2 mm; its vertical acceleration's halves by 0.05 m/s² of noise, too much to judge
+by.) The acceleration reference is also corrected for the window's change of vertical speed
+(:meth:`HoverLatch.update`)."""
 
 PHYSICAL = ("e_z", "acc_norm", "tilt", "roll", "pitch", "yaw", "xacc", "yacc", "zacc", "yaw_out")
 DERIVATIVES = ("e_z_rate", "e_z_acc", "roll_rate", "pitch_rate", "yaw_rate")
@@ -165,6 +167,8 @@ class HoverLatch:
         self._out: deque[float] = deque(maxlen=self.window)
         self._acc: deque[float] = deque(maxlen=self.window)
         self._acc_d: deque[float] = deque(maxlen=self.window)
+        self._vz: deque[float] = deque(maxlen=self.window)
+        self.rate_hz = rate_hz
         self.refs = References()
         self.declared_at_us: float | None = None
         # the streamed position target (x, y, z) when hover was declared, or when one first came
@@ -201,23 +205,31 @@ class HoverLatch:
         self._out.clear()
         self._acc.clear()
         self._acc_d.clear()
+        self._vz.clear()
 
     @property
     def hovering(self) -> bool:
         return self.declared_at_us is not None
 
+    def _acceleration_bias(self) -> float:
+        """The accelerometer's vertical bias over the window: the mean vertical acceleration
+        less the mean the vehicle really had (its change of vertical speed from the first
+        tenth of the window to the last, over the time between them). At a still hover the two
+        are the same; in the tail of a move the mean alone is the move's deceleration."""
+        a, vz = np.asarray(self._acc_d), np.asarray(self._vz)
+        k = max(1, len(vz) // 10)
+        span_s = (len(vz) - k) / self.rate_hz
+        dv = float(vz[-k:].mean() - vz[:k].mean())
+        return float(a.mean()) - (dv / span_s if span_s > 0 else 0.0)
+
     def _stationary(self) -> bool:
-        """The window's two halves agree: mean altitude within :data:`SETTLED_Z_M`, mean
-        vertical acceleration within :data:`SETTLED_ACC_M_S2`. A vehicle easing into a hover
-        is slow well before it has stopped, and the references latched then are the
-        manoeuvre's, not the hover's (its vertical acceleration's mean is the accelerometer
-        bias the TID takes the hover's deviations from)."""
+        """The window's two halves' mean altitudes agree within :data:`SETTLED_Z_M`: the
+        references latched while a vehicle still eases into a hover are the manoeuvre's."""
         h = self.window // 2
         if h < 1:
             return True
-        z, a = np.asarray(self._z), np.asarray(self._acc_d)
-        return bool(abs(z[:h].mean() - z[h:].mean()) <= SETTLED_Z_M
-                    and abs(a[:h].mean() - a[h:].mean()) <= SETTLED_ACC_M_S2)
+        z = np.asarray(self._z)
+        return bool(abs(z[:h].mean() - z[h:].mean()) <= SETTLED_Z_M)
 
     def update(self, batch: AlignedBatch) -> int | None:
         """Feed a batch; the index in it where hover was declared, if it was declared now."""
@@ -239,11 +251,12 @@ class HoverLatch:
             self._out.append(float(yaw_out[i]))
             self._acc.append(float(acc[i]))
             self._acc_d.append(float(acc_d[i]))
+            self._vz.append(float(f["vz"][i]))
             if len(self._z) == self.window:
                 if not self._stationary():
                     # still settling (the tail of a take-off or a commanded move): drop the
                     # older half and judge again once the window is whole
-                    for q in (self._z, self._yaw, self._out, self._acc, self._acc_d):
+                    for q in (self._z, self._yaw, self._out, self._acc, self._acc_d, self._vz):
                         for _ in range(self.window // 2):
                             q.popleft()
                     continue
@@ -257,7 +270,7 @@ class HoverLatch:
                     yaw_out=float(np.mean(out[np.isfinite(out)]))
                     if np.count_nonzero(np.isfinite(out)) >= len(out) // 2 else math.nan,
                     acc_norm=float(np.mean(self._acc)),
-                    e_z_acc=float(np.mean(self._acc_d)),
+                    e_z_acc=self._acceleration_bias(),
                 )
                 self.declared_at_us = float(batch.time_us[i])
                 tx, ty, tz = (float(f[k][i]) for k in ("target_x", "target_y", "target_z"))

@@ -166,6 +166,22 @@ def test_hover_is_not_declared_while_the_vehicle_creeps_into_its_target() -> Non
     assert placeholder.update(batch(n=n, z=-4.7, target_x=0.0, target_y=0.0, target_z=0.0)) == n - 1
 
 
+def test_the_accelerometer_bias_latched_is_not_the_tail_of_a_move() -> None:
+    """A window still decelerating at 0.1 m/s² (vz from 0.1 to −0.1 m/s over 2 s, within a cm
+    of its height: slow and settled as far as speed and altitude tell) with an accelerometer
+    bias of 0.02 m/s²: the reference is the bias, not the 0.12 m/s² the accelerometer reads."""
+    rate = 1000.0
+    n = int(BASE.safety.hover_settle_s * rate)
+    b = batch(n=n, z=-5.0)
+    t = np.arange(n) / rate
+    decel, bias = -0.1, 0.02
+    b.fields["vz"][:] = 0.1 + decel * t
+    b.fields["zacc"][:] = -GRAVITY + decel + bias  # level: FRD z is down, a_d = f_z + g
+    latch = HoverLatch(BASE.safety, BASE.motors, rate)
+    assert latch.update(b) == n - 1
+    assert latch.refs.e_z_acc == pytest.approx(bias, abs=1e-3)
+
+
 def test_a_servo_stream_that_starts_late_still_gives_the_yaw_output_reference() -> None:
     rate = 1000.0
     n = int(BASE.safety.hover_settle_s * rate)
