@@ -30,10 +30,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests" / "sitl"))
 
 import identify_proof as proof  # noqa: E402
-from ardupilot import ArduCopterSitl  # noqa: E402
 from conftest import find_launcher  # noqa: E402
 
 from companion.profile import default_base_path  # noqa: E402
+from companion.sim.ardupilot import ArduCopterSitl  # noqa: E402
 
 FORCES = {"quad": (9.0, 4.8, 15.0), "hexa": (9.0,), "freestyle": (4.8,), "callisto": (15.0,)}
 

@@ -50,7 +50,6 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests" / "sitl"))
 
 import identify_proof as proof  # noqa: E402
-from ardupilot import ArduCopterSitl, SitlError  # noqa: E402
 from conftest import MAX_INSTANCES, find_launcher  # noqa: E402
 
 from companion.detector import Steps  # noqa: E402
@@ -61,6 +60,7 @@ from companion.observer import ForceObserver, SustainedForce  # noqa: E402
 from companion.pipeline import FeatureBatch  # noqa: E402
 from companion.profile import Profile, load_profile  # noqa: E402
 from companion.replay import replay  # noqa: E402
+from companion.sim.ardupilot import ArduCopterSitl, SitlError  # noqa: E402
 from companion.tlog import read_tlog  # noqa: E402
 from companion.train.data import Interaction  # noqa: E402
 from companion.train.fit import threshold_fired  # noqa: E402

@@ -22,6 +22,7 @@ from companion.errors import CompanionError
 
 if TYPE_CHECKING:
     from companion.pipeline import FeatureBatch
+    from companion.sim.ardupilot import ArduCopterSitl
     from companion.tid import Variant
 
 
@@ -160,7 +161,100 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     """The service against the built-in fake autopilot: a pull is released, wind and pushes are not."""
     import asyncio
 
+    if args.sitl:
+        return _demo_sitl(args)
     return asyncio.run(_demo(args))
+
+
+SITL_AIRFRAME = "arducopter-sitl-quad"
+"""The profile ``companion demo --sitl`` flies: SITL's 3 kg quad, made by ``companion identify``."""
+
+
+def _demo_sitl(args: argparse.Namespace) -> int:
+    """The same demo on a real ArduCopter (SITL: ArduPilot's own controllers, EKF and physics):
+    the service on the autopilot's companion port, this process as the ground station on
+    another, 5 m/s of turbulent wind (not released), then a person's pull (released)."""
+    import tempfile
+
+    from companion.sim.ardupilot import ArduCopterSitl, SitlError, find_launcher, free_instance
+
+    if args.autopilot != "ardupilot":
+        print(f"error: companion demo --sitl flies ArduCopter SITL only; --autopilot {args.autopilot} "
+              "is not built yet", file=sys.stderr)
+        return 2
+    launcher, reason = (Path(args.sitl_launcher), "") if args.sitl_launcher else find_launcher()
+    if launcher is None or not launcher.is_file():
+        print(f"error: {reason or f'{launcher}: no such file'}", file=sys.stderr)
+        return 2
+    with tempfile.TemporaryDirectory(prefix="handover-demo-sitl-") as tmp:
+        print(f"handover-companion demo on a real ArduCopter (SITL: {launcher}): booting, arming and "
+              "taking off to 5 m in GUIDED (about a minute)...", flush=True)
+        try:
+            with ArduCopterSitl(launcher, Path(tmp) / "sitl", frame="+", instance=free_instance()) as sitl:
+                took = sitl.hover(5.0)
+                print(f"hovering after {took:.0f} s. The service connects to {sitl.companion_connection}; "
+                      f"this demo is the ground station on port {sitl.gcs_port}.", flush=True)
+                import asyncio
+
+                return asyncio.run(_demo_sitl_flight(sitl, Path(tmp)))
+        except SitlError as exc:
+            print(f"error: SITL: {exc}", file=sys.stderr)
+            return 1
+
+
+async def _demo_sitl_flight(sitl: ArduCopterSitl, folder: Path) -> int:
+    import asyncio
+    import contextlib
+
+    from companion.model import load_model
+    from companion.profile import load_profile
+    from companion.service import Service, ServiceConfig
+    from companion.sim.ardupilot import person_pull
+
+    base = load_profile(_default_base())
+    air = load_profile(Path(_default_base()).with_name(SITL_AIRFRAME + ".yaml"))
+    model = load_model(Path(_default_base()).parent.parent / "models" / "sdp")
+    show = frozenset({"state", "detection", "gate", "command", "ack", "released", "error", "autopilot"})
+    cfg = ServiceConfig(connection=sitl.companion_connection, airframe=air, base=base, models=(model,),
+                        events_dir=folder / "events", echo="text", echo_kinds=show)
+    service = Service(cfg)
+    task = asyncio.create_task(service.run(), name="service")
+    try:
+        async with asyncio.timeout(60):
+            while service.state != "ready":
+                await asyncio.sleep(0.1)
+        print("\n=== wind at 5 m/s, turbulent, for 15 s ===", flush=True)
+        await asyncio.to_thread(sitl.wind, 5.0, 45.0, 1.0)
+        await asyncio.to_thread(sitl.sleep_sim, 15.0)
+        await asyncio.to_thread(sitl.wind, 0.0)
+        wind_released = "released" in service.history
+        print("--> FALSE RELEASE" if wind_released else "--> no release (right)", flush=True)
+        await asyncio.to_thread(sitl.sleep_sim, 3.0)
+        print("\n=== a person pulls the payload down: 12 N for 1.5 s ===", flush=True)
+        truth = await asyncio.to_thread(sitl.shove, person_pull(4.0, 1.5), 1.5)
+        start_ms = truth[0][0]
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(10):
+                while not service.handovers:
+                    await asyncio.sleep(0.1)
+        said = [t for t in sitl.statustexts if "Gripper" in t]
+        released = [f for f in service.findings if "released" in service.history]
+        if released:
+            f = released[0]
+            m = sitl.latest("SERVO_OUTPUT_RAW")
+            print(f"--> detected {(f.time_boot_ms - start_ms) / 1000:.2f} s after the pull began, held, "
+                  "released" + (f"; ArduPilot says {said[-1]!r}" if said else "")
+                  + (f", servo 8 at {m.servo8_raw} µs" if m is not None else ""))
+        else:
+            print(f"--> NOT released (states: {' → '.join(service.history)})")
+        return 0 if released and not wind_released else 1
+    except TimeoutError:
+        print(f"--> the service did not become ready (states: {' → '.join(service.history)})")
+        return 1
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
 
 
 async def _demo(args: argparse.Namespace) -> int:
@@ -281,6 +375,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--scenario", default="sdp", help="the interaction to fly (default sdp)")
     p.add_argument("--takeoff", type=float, default=3.0, help="seconds of climb before the hover (default 3)")
+    p.add_argument("--sitl", action="store_true",
+                   help="fly a real ArduCopter SITL instead ($ARDUPILOT_SITL, or ../shared/sitl beside this "
+                        "checkout): the same demo on ArduPilot's own controllers and physics")
+    p.add_argument("--sitl-launcher", metavar="PATH", help="the SITL launcher to run (with --sitl)")
+    p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
+                   help="with --sitl: which autopilot (px4 is not built yet)")
     p.set_defaults(func=_cmd_demo)
     return parser
 

@@ -95,6 +95,9 @@ def test_mistakes_give_one_clear_line_and_a_nonzero_exit(tmp_path: Path) -> None
           "--events-dir", "/proc/handover/events"], "/proc/handover/events"),
         (["run", "--connection", "udpin:127.0.0.1:1", "--airframe", AIR, "--model", MODEL,
           "--signing-key-file", str(tmp_path / "no.key"), "--events-dir", str(tmp_path / "e")], "no.key"),
+        (["demo", "--sitl", "--sitl-launcher", str(tmp_path / "arducopter-sitl")],
+         "arducopter-sitl: no such file"),
+        (["demo", "--sitl", "--autopilot", "px4"], "ArduCopter SITL only"),
     ]
     env = {k: v for k, v in os.environ.items() if not k.startswith("HANDOVER_")}
     for argv, expected in cases:

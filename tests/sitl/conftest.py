@@ -12,32 +12,15 @@ ends, passed or failed.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import pytest
-from ardupilot import ArduCopterSitl
+
+from companion.sim.ardupilot import ArduCopterSitl, find_launcher
 
 HERE = Path(__file__).resolve().parent
-DEFAULT_LAUNCHER = HERE.parents[1].parent / "shared" / "sitl" / "arducopter-sitl"
 MAX_INSTANCES = 20
-
-
-def find_launcher() -> tuple[Path | None, str]:
-    """The SITL launcher, or None and the reason to skip."""
-    configured = os.environ.get("ARDUPILOT_SITL")
-    if configured:
-        path = Path(configured)
-        if path.is_file() and os.access(path, os.X_OK):
-            return path, ""
-        return None, f"ArduCopter SITL not found: ARDUPILOT_SITL={configured} is not an executable file"
-    if DEFAULT_LAUNCHER.is_file() and os.access(DEFAULT_LAUNCHER, os.X_OK):
-        return DEFAULT_LAUNCHER, ""
-    return None, (
-        f"ArduCopter SITL not found: set ARDUPILOT_SITL or provide ../shared/sitl/arducopter-sitl "
-        f"({DEFAULT_LAUNCHER})"
-    )
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -22,12 +22,12 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from ardupilot import ArduCopterSitl
 
 from companion.identify import error_response
 from companion.messages import Attitude, LocalPositionNed
 from companion.pipeline import FeaturePipeline, concat
 from companion.profile import Loop, Profile, load_profile
+from companion.sim.ardupilot import ArduCopterSitl
 from companion.tid import Variant
 from companion.tlog import read_tlog
 

@@ -12,10 +12,9 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from ardupilot import COPTER_MODES, ArduCopterSitl
-
 from companion.excite import ExcitationReport, fly_excitation
 from companion.messages import Attitude, Heartbeat, LocalPositionNed, ParamValue, SetPositionTargetLocalNed
+from companion.sim.ardupilot import COPTER_MODES, ArduCopterSitl
 from companion.tlog import TlogRecord, read_tlog
 
 OURS = 191  # the companion's component id

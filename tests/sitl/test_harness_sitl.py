@@ -10,10 +10,10 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import pytest
-from ardupilot import ArduCopterSitl
 from pymavlink.dialects.v20 import ardupilotmega
 
 from companion.messages import Attitude, HighresImu, LocalPositionNed, ServoOutputRaw
+from companion.sim.ardupilot import ArduCopterSitl
 from companion.tlog import read_tlog_messages
 
 pytestmark = pytest.mark.sitl

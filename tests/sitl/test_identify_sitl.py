@@ -12,9 +12,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 import identify_proof as proof
-from ardupilot import ArduCopterSitl
 
 from companion.profile import load_profile
+from companion.sim.ardupilot import ArduCopterSitl
 
 SitlFactory = Callable[..., ArduCopterSitl]
 

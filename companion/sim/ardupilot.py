@@ -1,11 +1,13 @@
-"""A real ArduCopter SITL for the tests: the autopilot as a process, flown over MAVLink as a GCS.
+"""A real ArduCopter SITL, as a process flown over MAVLink as a GCS: for the SITL tests
+(``tests/sitl``), the benches and ``companion demo --sitl``.
 
-:class:`ArduCopterSitl` starts the launcher (``../shared/sitl/arducopter-sitl``, see its
-README), connects to SERIAL0 (``tcp:127.0.0.1:5760 + 10 N``) as a GCS (system 255), reads every
-message in a background thread and flies the vehicle: streams, parameters, modes, arming,
-takeoff, GUIDED position and yaw targets, and SITL's own disturbances (``SIM_SHOVE_*``,
-``SIM_TWIST_*``, ``SIM_WIND_*``). The product under test connects to SERIAL1
-(:attr:`ArduCopterSitl.companion_connection`); ArduPilot routes between the two.
+:func:`find_launcher` finds the launcher (``$ARDUPILOT_SITL``, else
+``../shared/sitl/arducopter-sitl`` beside this checkout, see its README).
+:class:`ArduCopterSitl` starts it, connects to SERIAL0 (``tcp:127.0.0.1:5760 + 10 N``) as a GCS
+(system 255), reads every message in a background thread and flies the vehicle: streams,
+parameters, modes, arming, takeoff, GUIDED position and yaw targets, and SITL's own
+disturbances (``SIM_SHOVE_*``, ``SIM_TWIST_*``, ``SIM_WIND_*``). The product connects to
+SERIAL1 (:attr:`ArduCopterSitl.companion_connection`); ArduPilot routes between the two.
 
 Data timing is the autopilot's clock (the latest ``time_boot_ms`` received), so the tests hold
 at any ``--speedup`` and on a slow machine; ``time.monotonic()`` only bounds the waits. Every
@@ -43,7 +45,49 @@ __all__ = [
     "ArduCopterSitl",
     "SitlError",
     "SitlTimeout",
+    "find_launcher",
+    "free_instance",
+    "person_pull",
 ]
+
+DEFAULT_LAUNCHER = Path(__file__).resolve().parents[2].parent / "shared" / "sitl" / "arducopter-sitl"
+"""Where a checkout of this project finds the SITL it is developed against (``../shared``)."""
+
+
+def person_pull(peak_m_s2: float, duration_s: float, ramp_s: float = 0.4) -> Callable[[float], float]:
+    """A person pulling the payload down, as :meth:`ArduCopterSitl.shove`'s profile
+    (``SIM_SHOVE_Z``, m/s², body z down): up over ``ramp_s``, held at ``peak_m_s2``, let go over
+    ``ramp_s``; the force is the acceleration times the frame's mass."""
+
+    def f(t: float) -> float:
+        return peak_m_s2 * max(0.0, min(1.0, t / ramp_s, (duration_s - t) / ramp_s))
+
+    return f
+
+
+def free_instance(limit: int = 20) -> int:
+    """The lowest instance number whose ports are free (:meth:`ArduCopterSitl.ports_free`)."""
+    for n in range(limit):
+        if ArduCopterSitl.ports_free(n):
+            return n
+    raise SitlError(f"no free SITL instance among 0..{limit - 1}: are other SITLs running?")
+
+
+def find_launcher() -> tuple[Path | None, str]:
+    """The SITL launcher (``$ARDUPILOT_SITL`` when set, else :data:`DEFAULT_LAUNCHER`), or None
+    and one line saying what is missing."""
+    configured = os.environ.get("ARDUPILOT_SITL")
+    if configured:
+        path = Path(configured)
+        if path.is_file() and os.access(path, os.X_OK):
+            return path, ""
+        return None, f"ArduCopter SITL not found: ARDUPILOT_SITL={configured} is not an executable file"
+    if DEFAULT_LAUNCHER.is_file() and os.access(DEFAULT_LAUNCHER, os.X_OK):
+        return DEFAULT_LAUNCHER, ""
+    return None, (
+        f"ArduCopter SITL not found: set ARDUPILOT_SITL or provide ../shared/sitl/arducopter-sitl "
+        f"({DEFAULT_LAUNCHER})"
+    )
 
 T = TypeVar("T")
 
