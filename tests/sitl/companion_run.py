@@ -8,10 +8,13 @@ Waits are bounded on the wall clock and fail with the service's own output.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -122,3 +125,81 @@ class CompanionRun:
         """The first event of ``kind`` for which ``where`` holds."""
         return self.wait(lambda: next((e for e in self.events(kind) if where(e)), None), timeout_s,
                          f"{kind} event")
+
+
+class Relay:
+    """A TCP relay between the service and the autopilot's companion port, as a cable or a
+    router would be: :meth:`cut` drops the connection (the service sees the link go), and
+    :meth:`restore` lets it connect again; :meth:`inject` sends bytes up to the autopilot on
+    the service's link (another client of a shared link, a router's GCS)."""
+
+    def __init__(self, upstream_port: int) -> None:
+        self.upstream_port = upstream_port
+        self._listen = socket.create_server(("127.0.0.1", 0))
+        self.port = int(self._listen.getsockname()[1])
+        self._lock = threading.Lock()
+        self._pair: tuple[socket.socket, socket.socket] | None = None
+        self._open = threading.Event()
+        self._open.set()
+        self._stop = threading.Event()
+        self.connections = 0
+        threading.Thread(target=self._accept, name="relay", daemon=True).start()
+
+    @property
+    def connection(self) -> str:
+        return f"tcp:127.0.0.1:{self.port}"
+
+    def _accept(self) -> None:
+        self._listen.settimeout(0.2)
+        while not self._stop.is_set():
+            try:
+                down, _ = self._listen.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            if not self._open.is_set():
+                down.close()  # the cable is cut: refused, as the service's reconnects will find
+                continue
+            up = socket.create_connection(("127.0.0.1", self.upstream_port), timeout=5)
+            with self._lock:
+                self._pair = (down, up)
+                self.connections += 1
+            for a, b in ((down, up), (up, down)):
+                threading.Thread(target=self._pump, args=(a, b), daemon=True).start()
+
+    @staticmethod
+    def _pump(src: socket.socket, dst: socket.socket) -> None:
+        try:
+            while data := src.recv(65536):
+                dst.sendall(data)
+        except OSError:
+            pass
+        for s in (src, dst):
+            with contextlib.suppress(OSError):
+                s.shutdown(socket.SHUT_RDWR)
+
+    def cut(self) -> None:
+        """Drop the connection and refuse new ones until :meth:`restore`."""
+        self._open.clear()
+        with self._lock:
+            pair, self._pair = self._pair, None
+        for s in pair or ():
+            with contextlib.suppress(OSError):
+                s.shutdown(socket.SHUT_RDWR)
+            s.close()
+
+    def restore(self) -> None:
+        self._open.set()
+
+    def inject(self, data: bytes) -> None:
+        """Send ``data`` to the autopilot on the relayed connection."""
+        with self._lock:
+            if self._pair is None:
+                raise RuntimeError("the relay has no connection to inject into")
+            self._pair[1].sendall(data)
+
+    def close(self) -> None:
+        self._stop.set()
+        self.cut()
+        self._listen.close()

@@ -18,8 +18,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from companion_run import CompanionRun
+from companion_run import CompanionRun, Relay
 from conftest import MAX_INSTANCES, find_launcher
+from pymavlink.dialects.v20 import ardupilotmega
 
 from companion.sim.ardupilot import COPTER_MODES, ArduCopterSitl, free_instance, person_pull
 
@@ -45,9 +46,8 @@ def servo8(sitl: ArduCopterSitl) -> int:
     return int(m.servo8_raw)
 
 
-@pytest.fixture
-def service(sitl: ArduCopterSitl, tmp_path: Path) -> Iterator[CompanionRun]:
-    """The vehicle at its hover point in GUIDED with the payload grabbed; a fresh service."""
+def at_the_hover_with_the_payload(sitl: ArduCopterSitl) -> None:
+    """The vehicle back at its hover point in GUIDED, the gripper grabbed by the GCS."""
     if sitl.mode != COPTER_MODES["GUIDED"]:
         sitl.set_mode("GUIDED")
     sitl.goto_z(HEIGHT_M, timeout_s=60.0)
@@ -55,6 +55,12 @@ def service(sitl: ArduCopterSitl, tmp_path: Path) -> Iterator[CompanionRun]:
         assert sitl.command_long(_CMD_DO_GRIPPER, 1, 1) == 0, "the GCS could not grab the payload"
         sitl.sleep_sim(1.0)
     assert servo8(sitl) == SERVO_GRAB
+
+
+@pytest.fixture
+def service(sitl: ArduCopterSitl, tmp_path: Path) -> Iterator[CompanionRun]:
+    """The vehicle at its hover point in GUIDED with the payload grabbed; a fresh service."""
+    at_the_hover_with_the_payload(sitl)
     with CompanionRun(sitl.companion_connection, tmp_path / "service") as run:
         run.wait_state("ready", timeout_s=60.0)
         yield run
@@ -175,6 +181,47 @@ def test_the_gcs_changing_the_mode_during_the_hold_wins(sitl: ArduCopterSitl, se
         assert "give control back (mode BRAKE)" not in acks_after(service)
     finally:
         sitl.set_mode("GUIDED")
+
+
+def test_rates_reset_on_its_link_and_a_cut_link_are_noticed_and_the_next_pull_released(
+        sitl: ArduCopterSitl, tmp_path: Path) -> None:
+    """The service's link goes through a relay (a cable, a router). A ground station sharing
+    that link sets ATTITUDE to 10 Hz (ArduPilot keeps message intervals per link: only a
+    client of the same link can): the service stops being ready, names the stream, asks for
+    its rate again and is ready again. Then the link is cut for 4 s: it says so, waits for the
+    autopilot, reconnects, becomes ready, and the next pull is released."""
+    at_the_hover_with_the_payload(sitl)
+    relay = Relay(int(sitl.companion_connection.rsplit(":", 1)[1]))
+    try:
+        with CompanionRun(relay.connection, tmp_path / "service") as run:
+            run.wait_state("ready", timeout_s=60.0)
+            asked_before = len(attitude_asked(run))
+            gcs = ardupilotmega.MAVLink(None, srcSystem=255, srcComponent=190)
+            relay.inject(gcs.command_long_encode(1, 1, 511, 0, 30, 100_000, 0, 0, 0, 0, 0).pack(gcs))
+            slow = run.wait_event("health", 15.0, lambda e: any(
+                str(p).startswith("ATTITUDE at") and "needed" in str(p)
+                for p in e["detail"].get("problems", [])))
+            assert slow["detail"]["telemetry"] == "unhealthy"
+            run.wait(lambda: len(attitude_asked(run)) > asked_before, 15.0, "ATTITUDE asked for again")
+            run.wait_state("ready", timeout_s=30.0)
+            assert run.status()["streams"]["ATTITUDE"]["rate_hz"] >= 50
+            relay.cut()
+            run.wait_state("waiting_for_autopilot", timeout_s=15.0)
+            assert any(e["detail"].get("notice") in ("lost", "transport_closed") for e in run.events("link"))
+            sitl.sleep_sim(4.0)
+            relay.restore()
+            run.wait_state("ready", timeout_s=60.0)
+            assert relay.connections >= 2
+            truth = sitl.shove(person_pull(4.0, 1.5), 1.5)
+            ev = run.wait_event("released", 10.0)
+            assert ev["time_boot_ms"] - truth[0][0] <= 1500
+    finally:
+        relay.close()
+
+
+def attitude_asked(run: CompanionRun) -> list[dict[str, object]]:
+    return [e for e in run.events("link") if e["detail"].get("notice") == "rate_requested"
+            and e["detail"].get("stream") == "ATTITUDE"]
 
 
 def test_a_refused_gripper_is_reported_and_the_payload_still_held(
