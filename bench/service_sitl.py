@@ -85,8 +85,9 @@ class Px4:
             raise SystemExit(reason)
         self.s = stack.enter_context(px4.Px4Sitl(launcher, tmp / "px4"))
         self.s.hover()
+        self.s.sleep_sim(args.settle_s)
         self.args, self.airframe = args, ROOT / "airframes" / "qdrone-base.yaml"
-        self.what = f"SIH_MASS + {args.extra_kg:g} kg (about {9.81 * args.extra_kg:.1f} N) held 0.8 s"
+        self.what = f"SIH_MASS + {args.extra_kg:g} kg (about {9.81 * args.extra_kg:.1f} N) held 1.2 s"
 
     def ready(self) -> None:
         self.s.command_long(211, 1, 1)
@@ -103,6 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=1.5)
     ap.add_argument("--extra-kg", type=float, default=0.4, help="PX4: the pull as SIH_MASS added (kg)")
     ap.add_argument("--hover-s", type=float, default=20.0, help="hover over which the CPU is measured")
+    ap.add_argument("--settle-s", type=float, default=20.0,
+                    help="PX4: hover this long after the take-off before the first service starts")
     ap.add_argument("--model", type=Path, default=SDP)
     args = ap.parse_args(argv)
     rows = []
@@ -133,6 +136,9 @@ def main(argv: list[str] | None = None) -> int:
                     rel = run.wait_event("released", 15.0)
                 except AssertionError:
                     rows.append((k, None, None, None))
+                    said = [(e["kind"], e["time_boot_ms"], e["detail"]) for e in run.events()
+                            if e["kind"] in ("detection", "gate", "state")][-6:]
+                    print(f"pull {k} (start {start}) not released: {said}")
                     continue
                 det = next(e for e in run.events("detection") if e["detail"].get("acted"))
                 onset = int(rel["detail"]["onset_ms"])

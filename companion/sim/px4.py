@@ -11,7 +11,8 @@ product connects to the onboard link (:attr:`Px4Sitl.companion_connection`:
 A person: SIH has no shove parameter; raising ``SIH_MASS`` loads the vehicle as a downward
 pull of about Δm·g (the README's suggestion). PX4 writes its parameters to a file after each
 change and exits when a change lands during the write (measured: set every 50 ms along a
-profile, it exited within a second), so :meth:`Px4Sitl.pull` sets a few steps 0.3 s apart.
+profile, it exited within a second; 0.3 s apart, within a few pulls), so :meth:`Px4Sitl.pull`
+is a step: two writes :data:`PARAM_SPACING_S` apart.
 
 Where the launcher's ``bin/px4-*`` command links were flattened into small files by a copy
 (they read ``px4``: what a link pointed at), PX4's start-up script cannot run them; the
@@ -27,7 +28,7 @@ import os
 import subprocess
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from types import TracebackType
 from typing import Any, TypeVar
@@ -48,6 +49,10 @@ _CMD_NAV_TAKEOFF = 22
 _CMD_NAV_LAND = 21
 _RESULT_IN_PROGRESS = 5
 _PARAM_TYPE_REAL32 = 9
+PARAM_SPACING_S = 1.0
+"""The least time between two parameter writes: PX4 saves its parameters a moment after each
+change, and exits when the next change lands while it verifies the file (measured: writes 0.3 s
+apart killed it within a few pulls; every 50 ms, within a second)."""
 
 
 class Px4SitlError(RuntimeError):
@@ -274,17 +279,13 @@ class Px4Sitl:
         self.command_long(_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
         self.wait(lambda: not self.armed, timeout_s, "landed and disarmed")
 
-    def pull(self, extra_kg: float, hold_s: float = 0.8,
-             steps: Sequence[float] = (0.4, 0.75, 1.0)) -> list[tuple[int, float]]:
-        """A person pulling down about ``extra_kg`` · g: ``SIH_MASS`` raised in ``steps`` of it
-        0.3 s apart, held ``hold_s``, and let down the same way. The (time_boot_ms, mass) set."""
+    def pull(self, extra_kg: float, hold_s: float = 1.2) -> list[tuple[int, float]]:
+        """A person pulling down about ``extra_kg`` · g for ``hold_s``: ``SIH_MASS`` raised, then
+        set back, two parameter writes at least :data:`PARAM_SPACING_S` apart. The
+        (time_boot_ms, mass) set."""
         base = float(self.params.get("SIH_MASS", 1.0))
-        truth = []
-        for f in steps:
-            truth.append((self.set_param("SIH_MASS", base + f * extra_kg), base + f * extra_kg))
-            self.sleep_sim(0.3)
-        self.sleep_sim(max(hold_s - 0.3, 0.0))
-        for f in (*reversed(steps[:-1]), 0.0):
-            truth.append((self.set_param("SIH_MASS", base + f * extra_kg), base + f * extra_kg))
-            self.sleep_sim(0.3)
+        truth = [(self.set_param("SIH_MASS", base + extra_kg), base + extra_kg)]
+        self.sleep_sim(max(hold_s, PARAM_SPACING_S))
+        truth.append((self.set_param("SIH_MASS", base), base))
+        self.sleep_sim(PARAM_SPACING_S)
         return truth
