@@ -39,6 +39,8 @@ from typing import Any, BinaryIO, TypeVar
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega
 
+from companion.sim.launcher import locate
+
 __all__ = [
     "COPTER_MODES",
     "DEFAULT_STREAMS",
@@ -74,20 +76,10 @@ def free_instance(limit: int = 20) -> int:
 
 
 def find_launcher() -> tuple[Path | None, str]:
-    """The SITL launcher (``$ARDUPILOT_SITL`` when set, else :data:`DEFAULT_LAUNCHER`), or None
-    and one line saying what is missing."""
-    configured = os.environ.get("ARDUPILOT_SITL")
-    if configured:
-        path = Path(configured)
-        if path.is_file() and os.access(path, os.X_OK):
-            return path, ""
-        return None, f"ArduCopter SITL not found: ARDUPILOT_SITL={configured} is not an executable file"
-    if DEFAULT_LAUNCHER.is_file() and os.access(DEFAULT_LAUNCHER, os.X_OK):
-        return DEFAULT_LAUNCHER, ""
-    return None, (
-        f"ArduCopter SITL not found: set ARDUPILOT_SITL or provide ../shared/sitl/arducopter-sitl "
-        f"({DEFAULT_LAUNCHER})"
-    )
+    """The ArduCopter SITL launcher (``$ARDUPILOT_SITL`` when set, else
+    :data:`DEFAULT_LAUNCHER`), or None and one line saying what is missing."""
+    return locate("ARDUPILOT_SITL", DEFAULT_LAUNCHER, "ArduCopter SITL")
+
 
 T = TypeVar("T")
 

@@ -36,6 +36,7 @@ from typing import Any, TypeVar
 from pymavlink import mavutil
 
 from companion import vehicle
+from companion.sim.launcher import locate
 
 __all__ = ["Px4Sitl", "Px4SitlError", "find_launcher"]
 
@@ -60,18 +61,9 @@ class Px4SitlError(RuntimeError):
 
 
 def find_launcher() -> tuple[Path | None, str]:
-    """The PX4 SITL launcher (``$PX4_SITL`` when set, else :data:`DEFAULT_LAUNCHER`), or None and
-    one line saying what is missing."""
-    configured = os.environ.get("PX4_SITL")
-    if configured:
-        path = Path(configured)
-        if path.is_file() and os.access(path, os.X_OK):
-            return path, ""
-        return None, f"PX4 SITL not found: PX4_SITL={configured} is not an executable file"
-    if DEFAULT_LAUNCHER.is_file() and os.access(DEFAULT_LAUNCHER, os.X_OK):
-        return DEFAULT_LAUNCHER, ""
-    return None, (f"PX4 SITL not found: set PX4_SITL or provide ../shared/px4-sitl/px4-sitl "
-                  f"({DEFAULT_LAUNCHER})")
+    """The PX4 SITL launcher (``$PX4_SITL`` when set, else :data:`DEFAULT_LAUNCHER`), or None
+    and one line saying what is missing."""
+    return locate("PX4_SITL", DEFAULT_LAUNCHER, "PX4 SITL")
 
 
 class Px4Sitl:
