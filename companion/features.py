@@ -64,7 +64,7 @@ of 0.16 m/s² instead of about 0, which the quad's TID (an integrating cascade m
 turned into 2.9 m/s² of ‖a‖ for as long as the hover lasted. (The simulator's hovering base
 differs by 2 mm; its vertical acceleration's halves by 0.05 m/s² of noise, too much to judge
 by.) The acceleration reference is also corrected for the window's change of vertical speed
-(:meth:`HoverLatch.update`)."""
+(:meth:`HoverLatch._acceleration_bias`)."""
 
 PHYSICAL = ("e_z", "acc_norm", "tilt", "roll", "pitch", "yaw", "xacc", "yacc", "zacc", "yaw_out")
 DERIVATIVES = ("e_z_rate", "e_z_acc", "roll_rate", "pitch_rate", "yaw_rate")

@@ -61,6 +61,7 @@ from companion.messages import (
     PositionTargetLocalNed,
     ServoOutputRaw,
     SetPositionTargetLocalNed,
+    StatusText,
 )
 from companion.profile import load_profile
 from companion.sim.faults import FaultInjector, Faults
@@ -336,6 +337,8 @@ def test_ardupilot_mode_change_guided_target_gripper_and_servo() -> None:
             await peer.command(MAV_CMD_DO_GRIPPER, 1, 0)
             assert (await peer.ack(MAV_CMD_DO_GRIPPER)).result == MAV_RESULT_ACCEPTED  # at once
             assert fake.gripper == "open"
+            said = await peer.wait_for(lambda m: isinstance(m, StatusText) and "released" in m.text)
+            assert isinstance(said, StatusText) and said.text == "Gripper load released"  # as ArduCopter says
 
             await peer.command(MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 5)  # LOITER
             assert (await peer.ack(MAV_CMD_DO_SET_MODE)).result == MAV_RESULT_ACCEPTED
@@ -344,8 +347,8 @@ def test_ardupilot_mode_change_guided_target_gripper_and_servo() -> None:
             assert isinstance(target, PositionTargetLocalNed) and target.x != 1.0  # the scripted one again
             await peer.command(MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 99)
             assert (await peer.ack(MAV_CMD_DO_SET_MODE)).result == MAV_RESULT_FAILED
-            await peer.command(MAV_CMD_DO_SET_MODE, 0, 4)  # no custom-mode flag
-            assert (await peer.ack(MAV_CMD_DO_SET_MODE)).result == MAV_RESULT_UNSUPPORTED
+            await peer.command(MAV_CMD_DO_SET_MODE, 0, 4)  # no custom-mode flag: denied, as ArduCopter does
+            assert (await peer.ack(MAV_CMD_DO_SET_MODE)).result == MAV_RESULT_DENIED
 
             await peer.command(MAV_CMD_DO_REPOSITION, -1, 0, 0, 0, 47.4, 8.5, 10)  # not GUIDED, no flag
             assert (await peer.ack(MAV_CMD_DO_REPOSITION)).result == MAV_RESULT_DENIED

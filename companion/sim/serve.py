@@ -128,6 +128,7 @@ from companion.messages import (
     MAV_RESULT_IN_PROGRESS,
     MAV_RESULT_TEMPORARILY_REJECTED,
     MAV_RESULT_UNSUPPORTED,
+    MAV_SEVERITY_INFO,
     MAV_STATE_ACTIVE,
     MAV_STATE_STANDBY,
     MSG_ID_ATTITUDE,
@@ -914,7 +915,8 @@ class FakeAutopilot:
 
     def _set_interval(self, msg_id: int, interval: float) -> int:
         if msg_id not in self._sim_hz or not math.isfinite(interval):
-            return MAV_RESULT_FAILED
+            # ArduCopter denies a message it cannot send (measured on its SITL)
+            return MAV_RESULT_DENIED if self.flavour == "ardupilot" else MAV_RESULT_FAILED
         if self.flavour == "px4":
             if interval < -1e-5:
                 self._requested[msg_id] = -1
@@ -961,7 +963,7 @@ class FakeAutopilot:
 
     def _ardupilot_set_mode(self, p: tuple[float, ...]) -> int:
         if not _as_int(p[0]) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return MAV_RESULT_UNSUPPORTED
+            return MAV_RESULT_DENIED  # as ArduCopter SITL answers
         number = _as_int(p[1])
         name = next((m for m, n in ARDUPILOT_MODES.items() if n == number), None)
         if name is None:
@@ -977,7 +979,13 @@ class FakeAutopilot:
                 return MAV_RESULT_FAILED
             self.gripper = "open" if action == 0 else "closed"
             self._record("state", f"gripper {self.gripper}")
-            return MAV_RESULT_ACCEPTED
+            # what ArduCopter's servo gripper says (measured on ArduCopter SITL): the first as it
+            # starts, before the ACK; the second when its servo time is up (the fake: at once)
+            moving, done = ("releasing", "released") if action == 0 else ("grabbing", "grabbed")
+            self._send(StatusText(MAV_SEVERITY_INFO, f"Gripper load {moving}"))
+            self._ack(MAV_CMD_DO_GRIPPER, MAV_RESULT_ACCEPTED, to)
+            self._send(StatusText(MAV_SEVERITY_INFO, f"Gripper load {done}"))
+            return None
         pending = self._gripper_pending
         if pending is not None:
             if pending[0] == action:

@@ -14,17 +14,25 @@ it down ~15 cm (the shipped SDP found every pull of 1 s or more in that bench's 
 from __future__ import annotations
 
 import math
+import socket
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
+import conformance
 import pytest
-from companion_run import CompanionRun, Relay
+from companion_run import ROOT, CompanionRun, Relay
 from conftest import MAX_INSTANCES, find_launcher
 from pymavlink.dialects.v20 import ardupilotmega
 
 from companion.sim.ardupilot import COPTER_MODES, ArduCopterSitl, free_instance, person_pull
 
 HEIGHT_M = 5.0
+CANNOT_MATCH: dict[str, str] = {}
+"""Conformance steps whose answers cannot match, and why (docs/service.md lists them). None:
+the first run found three differences (an interval for a message ArduCopter cannot send and a
+mode without the custom-mode flag are DENIED; its gripper's STATUSTEXTs), fixed in the fake."""
 SERVO_GRAB, SERVO_RELEASE = 1900, 1100  # ../shared/sitl/gripper.parm: GRIP_GRAB, GRIP_RELEASE
 HOLD_S = 3.0  # the quad profile's hold.time_s
 _CMD_DO_GRIPPER = 211
@@ -258,6 +266,45 @@ def test_below_the_minimum_height_nothing_is_released(sitl: ArduCopterSitl, serv
         assert any("below 1 m" in str(e["detail"].get("why")) for e in service.events("state"))
     finally:
         sitl.goto_z(HEIGHT_M, timeout_s=60.0)
+
+
+def test_the_fake_autopilot_answers_as_arducopter_does(sitl: ArduCopterSitl, tmp_path: Path) -> None:
+    """The same command sequence (``conformance.STEPS``: message intervals, modes, the gripper,
+    a servo, a wrong target, an unknown command) from the companion's port to ArduCopter SITL
+    and to ``companion sim serve`` as ArduPilot: the same results, ACKs, modes in the next
+    HEARTBEAT, gripper STATUSTEXTs and ATTITUDE rates, but for :data:`CANNOT_MATCH`."""
+    at_the_hover_with_the_payload(sitl)
+    real = conformance.probe(sitl.companion_connection)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    # the fake flies the paper's PD loops, not the quad's cascade: the hexarotor, as ArduPilot
+    fake = subprocess.Popen([sys.executable, "-m", "companion.cli", "sim", "serve", "--airframe",
+                             str(ROOT / "airframes" / "f550-hexa.yaml"), "--flavour", "ardupilot",
+                             "--connection", f"tcpin:127.0.0.1:{port}", "--scenario", "hover",
+                             "--duration", "300"], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        ours = conformance.probe(f"tcp:127.0.0.1:{port}")
+    finally:
+        fake.terminate()
+        fake.wait(10)
+    at_the_hover_with_the_payload(sitl)
+    differ = []
+    for r, f in zip(real, ours, strict=True):
+        if r.step in CANNOT_MATCH:
+            continue
+        got = {"results": [x for x, _ in f.results], "mode": f.mode,
+               "gripper texts": [t for t in f.texts if "ripper" in t]}
+        want = {"results": [x for x, _ in r.results], "mode": r.mode,
+                "gripper texts": [t for t in r.texts if "ripper" in t]}
+        if got != want:
+            differ.append(f"{r.step}: ArduCopter {want}, fake {got}")
+        if r.attitude_hz is not None and f.attitude_hz is not None and \
+                abs(r.attitude_hz - f.attitude_hz) > 0.2 * max(r.attitude_hz, 5.0):
+            differ.append(f"{r.step}: ATTITUDE at {r.attitude_hz:.0f} Hz on ArduCopter, "
+                          f"{f.attitude_hz:.0f} on the fake")
+    assert not differ, "\n".join(differ)
 
 
 def test_landing_releases_nothing(sitl: ArduCopterSitl, service: CompanionRun) -> None:
