@@ -163,7 +163,8 @@ does not say which stream it answers), and a required one keeps the service from
 detector fed telemetry at a tenth of its rate sees an interpolated, lagging signal, not the one
 it was trained on). Loss of 30 % still passes."""
 RECOVER_FACTOR = 1.1
-"""A slow stream is slow until it is measured at this factor times its floor (never above the
+"""A slow stream with a floor of its own (:attr:`StreamRequest.min_hz`: the service's required
+streams) is slow until it is measured at this factor times its floor (never above 95 % of the
 rate asked for): a rate wavering about the floor does not flip the service in and out of ready."""
 CLOCK_STEP_MAX_S = 1.0
 """Rates are measured on the autopilot's clock (each message's own ``time_boot_ms`` or
@@ -974,7 +975,12 @@ class StreamRequest:
 
     @property
     def recover_hz(self) -> float:
-        """A slow stream is no longer slow at this measured rate (:data:`RECOVER_FACTOR`)."""
+        """A slow stream is no longer slow at this measured rate: :data:`RECOVER_FACTOR` of a
+        floor of its own (``min_hz``); the floor itself otherwise, where an autopilot that caps
+        a stream at half the ask (the fake's SERVO_OUTPUT_RAW at its 50 Hz for 100 asked) would
+        be asked again for ever."""
+        if self.min_hz is None:
+            return self.floor_hz
         return min(RECOVER_FACTOR * self.floor_hz, max(self.floor_hz, 0.95 * self.rate_hz))
 
 

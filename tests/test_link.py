@@ -389,6 +389,23 @@ def test_rates_are_measured_on_the_autopilots_clock_not_the_wall_clock() -> None
     asyncio.run(_with_link(body, streams=streams))
 
 
+def test_a_stream_without_a_floor_of_its_own_is_not_slow_just_over_half_its_ask() -> None:
+    """No ``min_hz``: slow under half the ask, and not slow again as soon as it is over it (an
+    autopilot that caps a stream at half the ask is not asked again for ever)."""
+    streams = (StreamRequest(30, "ATTITUDE", 100.0),)
+
+    async def body(link: Link, peer: Peer) -> None:
+        await peer.send(HB)
+        await _until(lambda: link.connected)
+        clock = _Clock()
+        await clock.attitude_at(peer, 20, 2.5)
+        assert link.slow_streams() != []
+        await clock.attitude_at(peer, 52, 2.5)
+        assert link.slow_streams() == []
+
+    asyncio.run(_with_link(body, streams=streams))
+
+
 def test_a_rate_wavering_about_its_floor_stays_slow_until_it_is_clearly_back() -> None:
     """The floor is what the consumer needs (``min_hz``), with hysteresis: once under it, the
     stream is slow until it is measured at :data:`RECOVER_FACTOR` of it; once back, a dip to just
