@@ -6,9 +6,9 @@ Written from the MAVLink command protocol (common.xml: COMMAND_LONG → COMMAND_
 and progress; SET_MESSAGE_INTERVAL's 0 = default and −1 = off; DO_SET_MODE's base mode flag
 and custom mode), not from the fake. :func:`probe` connects as the service does (system 1,
 component 191), sends each :data:`STEPS` command to the autopilot (1, 1), and records for
-each: every COMMAND_ACK for it within :data:`WINDOW_S` (result, progress), the STATUSTEXTs,
-and the mode the next HEARTBEAT reports; for the stream steps, ATTITUDE's rate on the
-autopilot's clock over the 2 s after.
+each: every COMMAND_ACK for it within :data:`WINDOW_S`
+(result, progress), the STATUSTEXTs, and the mode the next HEARTBEAT reports; for the stream
+steps, ATTITUDE's rate on the autopilot's clock over the 2 s after.
 """
 
 from __future__ import annotations
@@ -61,8 +61,9 @@ class Answer:
     attitude_hz: float | None = None
 
 
-def probe(connection: str, timeout_s: float = 60.0) -> list[Answer]:
-    """Send :data:`STEPS` on ``connection``; what came back for each."""
+def probe(connection: str, timeout_s: float = 60.0, *, wait_for_attitude: bool = False) -> list[Answer]:
+    """Send :data:`STEPS` on ``connection``; what came back for each. ``wait_for_attitude``: first
+    wait for the autopilot's ATTITUDE stream (an endpoint that streams without being asked)."""
     deadline = time.monotonic() + timeout_s
     while True:  # a fake just started may not listen yet
         try:
@@ -80,6 +81,12 @@ def probe(connection: str, timeout_s: float = 60.0) -> list[Answer]:
                 break
             if time.monotonic() > deadline:
                 raise RuntimeError(f"{connection}: no autopilot HEARTBEAT in {timeout_s:g} s")
+        # the fake sends only heartbeats while it simulates its scenario, which on a busy machine
+        # outlasts the first step's window (CI measured ATTITUDE at 0 Hz there); ArduCopter streams
+        # nothing on the companion's port until asked
+        while wait_for_attitude and m.recv_match(type="ATTITUDE", blocking=True, timeout=1.0) is None:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{connection}: no ATTITUDE stream in {timeout_s:g} s")
         return [_step(m, s) for s in STEPS]
     finally:
         m.close()

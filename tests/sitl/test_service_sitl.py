@@ -285,7 +285,7 @@ def test_the_fake_autopilot_answers_as_arducopter_does(sitl: ArduCopterSitl, tmp
                              "--duration", "300"], cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     try:
-        ours = conformance.probe(f"tcp:127.0.0.1:{port}")
+        ours = conformance.probe(f"tcp:127.0.0.1:{port}", wait_for_attitude=True)
     finally:
         fake.terminate()
         fake.wait(10)
