@@ -156,12 +156,13 @@ DEGRADED = {"lost": 0.05, "garbled": 0.01, "disordered": 0.05}
 fraction of the frames sent that were lost, the fraction of the bytes received that were not
 part of a valid frame (corrupt frames and garbage), and the fraction of the frames that came
 twice or out of order."""
-SLOW_FRACTION = 0.5
+SLOW_FRACTION = 0.4
 """A stream with no floor of its own (:attr:`StreamRequest.min_hz`) is *slow* below this fraction
 of the rate asked for: asked for again (the request or its ACK may have been lost; MAVLink's ACK
-does not say which stream it answers), and a required one keeps the service from releasing (a
-detector fed telemetry at a tenth of its rate sees an interpolated, lagging signal, not the one
-it was trained on). Loss of 30 % still passes."""
+does not say which stream it answers). Loss of 30 % still passes, and so does an autopilot that
+sends a stream at half the ask (the fake's SERVO_OUTPUT_RAW at its 50 Hz for the 100 identify
+asks): at exactly half, a busy machine's jitter measured it under 0.5 and the link asked again
+every few seconds, once just after a pilot had taken the vehicle back from an excitation."""
 RECOVER_FACTOR = 1.1
 """A slow stream with a floor of its own (:attr:`StreamRequest.min_hz`: the service's required
 streams) is slow until it is measured at this factor times its floor (never above 95 % of the
@@ -976,9 +977,8 @@ class StreamRequest:
     @property
     def recover_hz(self) -> float:
         """A slow stream is no longer slow at this measured rate: :data:`RECOVER_FACTOR` of a
-        floor of its own (``min_hz``); the floor itself otherwise, where an autopilot that caps
-        a stream at half the ask (the fake's SERVO_OUTPUT_RAW at its 50 Hz for 100 asked) would
-        be asked again for ever."""
+        floor of its own (``min_hz``); the floor itself otherwise (no hysteresis: an autopilot
+        that caps a stream near the floor would be asked again for ever)."""
         if self.min_hz is None:
             return self.floor_hz
         return min(RECOVER_FACTOR * self.floor_hz, max(self.floor_hz, 0.95 * self.rate_hz))

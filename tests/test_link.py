@@ -235,9 +235,11 @@ def test_streams_are_requested_at_their_rates_and_asked_again_when_they_fall_awa
         asks = {int(c.params[0]): c.params[1] for c in peer.commands(MAV_CMD_SET_MESSAGE_INTERVAL)}
         assert asks == {30: pytest.approx(20000.0), 105: pytest.approx(5000.0)}
 
+        loop = asyncio.get_running_loop()
+
         async def attitude_at(hz: float, seconds: float) -> None:
-            for i in range(int(hz * seconds)):
-                await peer.send(HB if i % 20 == 0 else Attitude(i, 0, 0, 0, 0, 0, 0))
+            for i in range(int(hz * seconds)):  # stamped with the time sent, as an autopilot does
+                await peer.send(HB if i % 20 == 0 else Attitude(int(loop.time() * 1000), 0, 0, 0, 0, 0, 0))
                 await asyncio.sleep(1 / hz)
 
         await attitude_at(50, 1.0)
@@ -372,7 +374,7 @@ def test_a_stream_under_half_its_rate_is_slow_until_it_comes_at_its_rate() -> No
 def test_rates_are_measured_on_the_autopilots_clock_not_the_wall_clock() -> None:
     """A lockstep SITL on a busy machine runs its simulation at half the wall clock: it sends
     250 Hz of its own time, 125 messages a wall second. That is the rate it was asked for, and
-    the stream is not slow; a stream really sent at 125 Hz of its own time is measured so."""
+    the stream is not slow; a stream really sent at 80 Hz of its own time is measured so."""
     streams = (StreamRequest(30, "ATTITUDE", 250.0),)
 
     async def body(link: Link, peer: Peer) -> None:
@@ -382,16 +384,17 @@ def test_rates_are_measured_on_the_autopilots_clock_not_the_wall_clock() -> None
         await clock.attitude_at(peer, 250, 2.5, wall_hz=125)
         assert link.rate_hz(30) == pytest.approx(250, rel=0.05)
         assert link.slow_streams() == []
-        await clock.attitude_at(peer, 100, 2.5)  # 100 Hz on both clocks: under half the 250 asked
-        assert link.rate_hz(30) == pytest.approx(100, rel=0.05)
+        await clock.attitude_at(peer, 80, 2.5)  # 80 Hz on both clocks: under 40 % of the 250 asked
+        assert link.rate_hz(30) == pytest.approx(80, rel=0.05)
         assert [h.request.name for h in link.slow_streams()] == ["ATTITUDE"]
 
     asyncio.run(_with_link(body, streams=streams))
 
 
 def test_a_stream_without_a_floor_of_its_own_is_not_slow_just_over_half_its_ask() -> None:
-    """No ``min_hz``: slow under half the ask, and not slow again as soon as it is over it (an
-    autopilot that caps a stream at half the ask is not asked again for ever)."""
+    """No ``min_hz``: slow under :data:`SLOW_FRACTION` of the ask, and not slow again as soon as
+    it is over it; a stream sent at about half the ask is not slow (an autopilot that caps a
+    stream there is not asked again for ever)."""
     streams = (StreamRequest(30, "ATTITUDE", 100.0),)
 
     async def body(link: Link, peer: Peer) -> None:
@@ -400,7 +403,7 @@ def test_a_stream_without_a_floor_of_its_own_is_not_slow_just_over_half_its_ask(
         clock = _Clock()
         await clock.attitude_at(peer, 20, 2.5)
         assert link.slow_streams() != []
-        await clock.attitude_at(peer, 52, 2.5)
+        await clock.attitude_at(peer, 48, 2.5)  # half the ask, as a busy machine measures it
         assert link.slow_streams() == []
 
     asyncio.run(_with_link(body, streams=streams))
