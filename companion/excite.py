@@ -14,10 +14,13 @@ its planned start, and the segments report the ``time_boot_ms`` at which each ta
 ``time.monotonic()`` (the event loop's clock) only judges stale telemetry and bounds the waits.
 
 The flight aborts at once on: a mode change by anybody else, a disarm, a height below the
-minimum, telemetry older than ``stale_s``, a position error beyond ``max_error_m`` from the
-commanded point, a lost link. After a mode change by someone else, or a disarm, nothing more is
-sent (the pilot or the ground station has the vehicle); otherwise the hover point is commanded
-again and the original mode restored.
+minimum, telemetry older than ``stale_s``, a height error beyond ``max_error_m`` from the
+commanded point or a horizontal one beyond ``max_drift_m``, a lost link. The two are apart
+because the excitation is vertical (and yaw): the height follows it closely, while a GPS
+position wanders on its own (PX4 SITL's SIH quad, held at one OFFBOARD set-point, wandered
+0.79 m in 10 s; one 0.5 m limit on both aborted every PX4 excitation). After a mode change by
+someone else, or a disarm, nothing more is sent (the pilot or the ground station has the
+vehicle); otherwise the hover point is commanded again and the original mode restored.
 
 ArduPilot flies in GUIDED (entered from LOITER, POSHOLD or BRAKE, and left for that mode at the
 end). PX4 flies in OFFBOARD, which it enters only with a setpoint stream already coming (more
@@ -200,7 +203,8 @@ def excitation_plan(axes: Sequence[str] = AXES, amplitude_m: float = 0.10, ampli
 
 async def fly_excitation(connection: str, out: Path, *, axes: Sequence[str] = AXES, amplitude_m: float = 0.10,
                          amplitude_deg: float = 10.0, min_height_m: float = 1.0, max_error_m: float = 0.5,
-                         stale_s: float = 0.5, on_event: Callable[[str], None] | None = None,
+                         max_drift_m: float = 2.0, stale_s: float = 0.5,
+                         on_event: Callable[[str], None] | None = None,
                          half_periods_s: Sequence[float] = HALF_PERIODS_S, rest_s: float = REST_S,
                          repeats: int = REPEATS, settle_s: float = SETTLE_S,
                          params_timeout_s: float = 60.0) -> ExcitationReport:
@@ -221,7 +225,8 @@ async def fly_excitation(connection: str, out: Path, *, axes: Sequence[str] = AX
     if "altitude" in axes and not max_error_m > 2 * amplitude_m:
         raise ValueError(f"max_error_m={max_error_m!r}: expected more than twice amplitude_m "
                          f"({2 * amplitude_m:g} m: the step from +amplitude to -amplitude)")
-    for name, value in (("min_height_m", min_height_m), ("stale_s", stale_s), ("max_error_m", max_error_m)):
+    for name, value in (("min_height_m", min_height_m), ("stale_s", stale_s), ("max_error_m", max_error_m),
+                        ("max_drift_m", max_drift_m)):
         if not (isinstance(value, int | float) and 0.0 < value < 100.0):
             raise ValueError(f"{name}={value!r}: expected a positive number below 100")
     out = Path(out)
@@ -231,7 +236,7 @@ async def fly_excitation(connection: str, out: Path, *, axes: Sequence[str] = AX
             link.tap = link.tap_sent = frames
             recorder = asyncio.create_task(_record(writer, frames), name="excite recorder")
             flight = _Flight(link, plan, tuple(axes), min_height_m=min_height_m, max_error_m=max_error_m,
-                             stale_s=stale_s, on_event=on_event)
+                             max_drift_m=max_drift_m, stale_s=stale_s, on_event=on_event)
             link.listen(flight.on_messages)
             try:
                 report = await flight.run(out, params_timeout_s)
@@ -252,12 +257,14 @@ class _Flight:
     """One excitation on one link: the listener's view of the vehicle, and the loop that flies."""
 
     def __init__(self, link: Link, plan: list[Segment], axes: tuple[str, ...], *, min_height_m: float,
-                 max_error_m: float, stale_s: float, on_event: Callable[[str], None] | None) -> None:
+                 max_error_m: float, max_drift_m: float, stale_s: float,
+                 on_event: Callable[[str], None] | None) -> None:
         self.link = link
         self.plan = plan
         self.axes = axes
         self.min_height_m = min_height_m
         self.max_error_m = max_error_m
+        self.max_drift_m = max_drift_m
         self.stale_s = stale_s
         self.on_event = on_event
         self.wake = asyncio.Event()
@@ -312,9 +319,11 @@ class _Flight:
             self.abort = f"height {-p.z:.2f} m below the minimum {self.min_height_m:g} m"
         elif self.target is not None:
             tx, ty, tz = self.target
-            error = math.sqrt((p.x - tx) ** 2 + (p.y - ty) ** 2 + (p.z - tz) ** 2)
+            error, drift = abs(p.z - tz), math.hypot(p.x - tx, p.y - ty)
             if error > self.max_error_m:
-                self.abort = f"position error {error:.2f} m beyond {self.max_error_m:g} m"
+                self.abort = f"height error {error:.2f} m beyond {self.max_error_m:g} m"
+            elif drift > self.max_drift_m:
+                self.abort = f"horizontal position error {drift:.2f} m beyond {self.max_drift_m:g} m"
 
     # the loop ---------------------------------------------------------------------------------
 

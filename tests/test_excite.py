@@ -308,3 +308,21 @@ def test_it_refuses_what_it_may_not_fly_and_sends_no_target(tmp_path: Path, serv
     assert read_tlog_messages(tmp_path / "refused.tlog")  # what was heard is kept
     assert not (tmp_path / "refused.tlog.segments.json").exists()
 
+
+
+def test_a_wandering_gps_position_does_not_abort_but_a_vehicle_that_does_not_follow_does() -> None:
+    """The limits are per direction: the excitation is vertical, a GPS position wanders sideways on
+    its own (PX4 SITL's SIH quad: 0.79 m in 10 s at one set-point). 1.5 m sideways goes on; 0.6 m
+    of height, or 2.5 m sideways, aborts and says which."""
+    from companion.excite import _Flight
+
+    def check(dx: float, dz: float) -> str | None:
+        f = _Flight(None, [], ("altitude",), min_height_m=1.0, max_error_m=0.5,  # type: ignore[arg-type]
+                    max_drift_m=2.0, stale_s=0.5, on_event=None)
+        f.owned, f.target = True, (1.0, 2.0, -5.0)
+        f._check_position(LocalPositionNed(1000, 1.0 + dx, 2.0, -5.0 + dz, 0.0, 0.0, 0.0))
+        return f.abort
+
+    assert check(1.5, 0.2) is None
+    assert check(0.0, 0.6) == "height error 0.60 m beyond 0.5 m"
+    assert check(2.5, 0.0) == "horizontal position error 2.50 m beyond 2 m"

@@ -1,7 +1,8 @@
 """The excitation flight (companion.excite) against a real ArduCopter SITL: the + quad hovering at
 5 m in GUIDED (the harness is the GCS on SERIAL0), fly_excitation over SERIAL1 as the companion.
 
-Each test boots its own SITL (~50 s) and flies at 1x: about 2 minutes each."""
+One SITL per module, booted to the hover once (~50 s); each test starts in GUIDED at the hover
+point and flies at 1x."""
 
 from __future__ import annotations
 
@@ -9,16 +10,40 @@ import asyncio
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Iterator
 from pathlib import Path
+
+import pytest
+from conftest import MAX_INSTANCES
 
 from companion.excite import ExcitationReport, fly_excitation
 from companion.messages import Attitude, Heartbeat, LocalPositionNed, ParamValue, SetPositionTargetLocalNed
-from companion.sim.ardupilot import COPTER_MODES, ArduCopterSitl
+from companion.sim.ardupilot import COPTER_MODES, ArduCopterSitl, find_launcher, free_instance
 from companion.tlog import TlogRecord, read_tlog
 
 OURS = 191  # the companion's component id
-SitlFactory = Callable[..., ArduCopterSitl]
+HEIGHT_M = 5.0
+
+
+@pytest.fixture(scope="module")
+def quad(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ArduCopterSitl]:
+    launcher, reason = find_launcher()
+    if launcher is None:
+        pytest.skip(reason)
+    with ArduCopterSitl(launcher, tmp_path_factory.mktemp("sitl-excite"), frame="+",
+                        instance=free_instance(MAX_INSTANCES)) as s:
+        s.hover(HEIGHT_M)
+        yield s
+
+
+@pytest.fixture
+def sitl(quad: ArduCopterSitl) -> ArduCopterSitl:
+    """The quad in GUIDED at its hover point (a test before may have left it in BRAKE)."""
+    if quad.mode != COPTER_MODES["GUIDED"]:
+        quad.set_mode("GUIDED")
+    quad.goto_z(HEIGHT_M, timeout_s=60.0)
+    quad.sleep_sim(2.0)
+    return quad
 
 
 def _records(path: Path) -> list[TlogRecord]:
@@ -44,10 +69,8 @@ def _response(records: list[TlogRecord], report: ExcitationReport, axis: str, t0
     return out
 
 
-def test_the_excitation_flies_on_arducopter_and_hands_guided_back(sitl_factory: SitlFactory,
+def test_the_excitation_flies_on_arducopter_and_hands_guided_back(sitl: ArduCopterSitl,
                                                                    tmp_path: Path) -> None:
-    sitl = sitl_factory("+")
-    sitl.hover(5.0)
     events: list[str] = []
     t_wall = time.monotonic()
     report = asyncio.run(fly_excitation(sitl.companion_connection, tmp_path / "excite.tlog",
@@ -91,10 +114,8 @@ def test_the_excitation_flies_on_arducopter_and_hands_guided_back(sitl_factory: 
     assert {s["repetition"] for s in doc["segments"]} == {1, 2}
 
 
-def test_a_gcs_switch_to_brake_aborts_and_no_target_follows(sitl_factory: SitlFactory,
+def test_a_gcs_switch_to_brake_aborts_and_no_target_follows(sitl: ArduCopterSitl,
                                                             tmp_path: Path) -> None:
-    sitl = sitl_factory("+")
-    sitl.hover(5.0)
     events: list[str] = []
 
     async def main() -> ExcitationReport:

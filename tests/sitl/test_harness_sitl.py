@@ -1,4 +1,8 @@
-"""The SITL harness against the real ArduCopter: hover, a person's pull, the tlog, two instances."""
+"""The SITL harness against the real ArduCopter: hover, a person's pull, the tlog, two instances.
+
+One pair per module, a + quad and a hexa booted side by side on the two lowest free instances
+(each boot and take-off is most of a minute of CI; the tests here only read or move their own
+vehicle)."""
 
 from __future__ import annotations
 
@@ -6,20 +10,45 @@ import itertools
 import math
 import socket
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import pytest
+from conftest import MAX_INSTANCES
 from pymavlink.dialects.v20 import ardupilotmega
 
 from companion.messages import Attitude, HighresImu, LocalPositionNed, ServoOutputRaw
-from companion.sim.ardupilot import ArduCopterSitl
+from companion.sim.ardupilot import ArduCopterSitl, find_launcher
 from companion.tlog import read_tlog_messages
 
 pytestmark = pytest.mark.sitl
 
 HOVER_M = 5.0
-SitlFactory = Callable[..., ArduCopterSitl]  # the sitl_factory fixture of conftest.py
+HEXA_M = 3.0
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[ArduCopterSitl, ArduCopterSitl, float]]:
+    """A + quad hovering at :data:`HOVER_M` and a hexa at :data:`HEXA_M`, booted at once on the
+    two lowest free instances; with the quad's boot-to-hover wall time."""
+    launcher, reason = find_launcher()
+    if launcher is None:
+        pytest.skip(reason)
+    free = [n for n in range(MAX_INSTANCES) if ArduCopterSitl.ports_free(n)][:2]
+    if len(free) < 2:
+        pytest.fail(f"no two free SITL instances among 0..{MAX_INSTANCES - 1}")
+    folder = tmp_path_factory.mktemp("sitl-harness")
+    quad = ArduCopterSitl(launcher, folder / "quad", frame="+", instance=free[0])
+    hexa = ArduCopterSitl(launcher, folder / "hexa", frame="hexa", instance=free[1])
+    try:
+        quad.start()
+        hexa.start()  # both boot at once
+        hover_s = quad.hover(HOVER_M)
+        hexa.hover(HEXA_M)
+        yield quad, hexa, hover_s
+    finally:
+        hexa.close()
+        quad.close()
 
 
 def raised_cosine(peak: float, duration_s: float) -> Callable[[float], float]:
@@ -33,9 +62,9 @@ def raised_cosine(peak: float, duration_s: float) -> Callable[[float], float]:
     return profile
 
 
-def test_shove_dips_the_hover_and_it_recovers(sitl_factory: SitlFactory, tmp_path: Path) -> None:
-    quad = sitl_factory("+")
-    hover_s = quad.hover(HOVER_M)
+def test_shove_dips_the_hover_and_it_recovers(pair: tuple[ArduCopterSitl, ArduCopterSitl, float],
+                                              tmp_path: Path) -> None:
+    quad, _, hover_s = pair
     print(f"boot to hover at {HOVER_M} m: {hover_s:.1f} s wall, autopilot at {quad.time_boot_ms} ms")
     assert quad.height == pytest.approx(HOVER_M, abs=0.1)
 
@@ -90,15 +119,12 @@ def _time_ms(m: object) -> float:
     return float(t) if t is not None else float(getattr(m, "time_usec", 0)) / 1000.0
 
 
-def test_two_instances_side_by_side(sitl_factory: SitlFactory) -> None:
-    quad = sitl_factory("+")
-    hexa = sitl_factory("hexa")  # the next free instance (1 on a quiet machine); both boot at once
+def test_two_instances_side_by_side(pair: tuple[ArduCopterSitl, ArduCopterSitl, float]) -> None:
+    quad, hexa, _ = pair
     assert hexa.instance != quad.instance
     assert hexa.gcs_port - quad.gcs_port == 10 * (hexa.instance - quad.instance)
     assert hexa.companion_connection != quad.companion_connection
-
-    quad.hover(HOVER_M)
-    hexa.hover(3.0)
+    assert quad.height == pytest.approx(HOVER_M, abs=0.1) and hexa.height == pytest.approx(HEXA_M, abs=0.1)
     assert quad.latest("HEARTBEAT").type == ardupilotmega.MAV_TYPE_QUADROTOR
     assert hexa.latest("HEARTBEAT").type == ardupilotmega.MAV_TYPE_HEXAROTOR
     assert quad.fetch_params()["FRAME_CLASS"] == 1

@@ -13,6 +13,7 @@ it down ~15 cm (the shipped SDP found every pull of 1 s or more in that bench's 
 
 from __future__ import annotations
 
+import concurrent.futures
 import math
 import socket
 import subprocess
@@ -274,7 +275,6 @@ def test_the_fake_autopilot_answers_as_arducopter_does(sitl: ArduCopterSitl, tmp
     and to ``companion sim serve`` as ArduPilot: the same results, ACKs, modes in the next
     HEARTBEAT, gripper STATUSTEXTs and ATTITUDE rates, but for :data:`CANNOT_MATCH`."""
     at_the_hover_with_the_payload(sitl)
-    real = conformance.probe(sitl.companion_connection)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -284,8 +284,11 @@ def test_the_fake_autopilot_answers_as_arducopter_does(sitl: ArduCopterSitl, tmp
                              "--connection", f"tcpin:127.0.0.1:{port}", "--scenario", "hover",
                              "--duration", "300"], cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
-    try:
-        ours = conformance.probe(f"tcp:127.0.0.1:{port}", wait_for_attitude=True)
+    try:  # the two probes side by side (each ~30 s; neither endpoint knows of the other)
+        with concurrent.futures.ThreadPoolExecutor(2) as pool:
+            probing = pool.submit(conformance.probe, f"tcp:127.0.0.1:{port}", wait_for_attitude=True)
+            real = conformance.probe(sitl.companion_connection)
+            ours = probing.result()
     finally:
         fake.terminate()
         fake.wait(10)
