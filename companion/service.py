@@ -109,6 +109,13 @@ REQUIRED_STREAMS = {MSG_ID_ATTITUDE: "ATTITUDE", MSG_ID_LOCAL_POSITION_NED: "LOC
                     MSG_ID_HIGHRES_IMU: "HIGHRES_IMU"}
 MAV_FRAME_LOCAL_NED = 1
 ONSET_LOOKBACK_S = 1.5
+SPEED_PEAK_FACTOR = 3.0
+"""Settled (the gate's "hovering"): over the profile's ``hover_settle_s``, tilt under its
+``max_tilt_deg``, height over its minimum, armed, at every sample; and the speed's *mean* under
+``max_speed_m_s``, with no sample over this factor times it. A GPS hover's velocity estimate
+wanders: PX4 SITL's SIH quad in AUTO.LOITER reads 0.17 m/s median, 0.45 m/s at the 99th
+percentile, over 0.3 m/s in 22 % of its samples, and a limit on every sample refused all four
+pulls it detected in one test flight. A vehicle flying somewhere, or knocked, still is not."""
 FIRST_HEALTH_S = 5.0  # telemetry unhealthy since start this long: said (the health event)
 HEARTBEAT_STALE_S = 3.5  # three 1 Hz heartbeats missed: armed and mode are no longer known
 _POSITION_ONLY = 0b0000_1101_1111_1000  # SET_POSITION_TARGET type_mask: use x, y, z (and yaw)
@@ -216,7 +223,8 @@ class VehicleState:
     position: LocalPositionNed | None = None
     attitude: Attitude | None = None
     last: dict[int, float] = field(default_factory=dict)  # msg id → monotonic arrival
-    settled_since_us: float | None = None  # autopilot time since which it has hovered
+    settled_since_us: float | None = None  # autopilot time since which tilt, height and arming held
+    speeds: deque[tuple[float, float]] = field(default_factory=deque)  # (t_us, m/s) over the settle time
     history: deque[tuple[float, bool, LocalPositionNed]] = field(default_factory=lambda: deque(maxlen=2000))
 
     @property
@@ -477,14 +485,24 @@ class Service:
         att = v.attitude
         speed = math.sqrt(p.vx ** 2 + p.vy ** 2 + p.vz ** 2)
         tilt = _tilt_deg(att) if att is not None else math.inf
-        ok = speed <= s.max_speed_m_s and tilt <= s.max_tilt_deg and -p.z >= s.min_height_m and v.armed
+        ok = tilt <= s.max_tilt_deg and -p.z >= s.min_height_m and v.armed
         t_us = p.time_boot_ms * 1000.0
+        back = bool(v.history) and t_us < v.history[-1][0]  # the clock went back: a reboot
         if ok:
-            if v.settled_since_us is None or (v.history and t_us < v.history[-1][0]):
+            if v.settled_since_us is None or back:
                 v.settled_since_us = t_us
         else:
             v.settled_since_us = None
-        settled = v.settled_since_us is not None and t_us - v.settled_since_us >= s.hover_settle_s * 1e6
+        w = v.speeds
+        if back:
+            w.clear()
+        w.append((t_us, speed))
+        while w[0][0] < t_us - s.hover_settle_s * 1e6:
+            w.popleft()
+        calm = sum(x for _, x in w) / len(w) <= s.max_speed_m_s and \
+            max(x for _, x in w) <= SPEED_PEAK_FACTOR * s.max_speed_m_s
+        settled = calm and v.settled_since_us is not None and \
+            t_us - v.settled_since_us >= s.hover_settle_s * 1e6
         v.history.append((t_us, settled, p))
 
     def _hovering_at(self, t_us: float) -> tuple[bool, LocalPositionNed | None]:
@@ -653,6 +671,7 @@ class Service:
         if reboots != self._reboots:
             self._reboots = reboots
             v.history.clear()
+            v.speeds.clear()
             v.settled_since_us = None
             self.emit("autopilot", {"what": "reboot", "reboots": reboots}, severity="warning",
                       text="autopilot rebooted")

@@ -18,6 +18,9 @@ from companion.messages import (
     MAV_CMD_DO_SET_MODE,
     MAV_CMD_DO_SET_SERVO,
     MAV_RESULT_ACCEPTED,
+    Attitude,
+    Heartbeat,
+    LocalPositionNed,
     SetPositionTargetLocalNed,
 )
 from companion.model import Model, load_model
@@ -351,6 +354,36 @@ def test_link_loss_mid_hover_disables_release_and_it_recovers(tmp_path: Path) ->
         == ["lost", "restored"]
     assert released(f) and f.fake.gripper == "open", (f.service.history, f.kinds("ack"), f.kinds("error"))
 
+
+
+def _settled_after(tmp_path: Path, speed: Callable[[int], float], seconds: float = 4.0) -> bool:
+    """Whether the gate counts the vehicle as hovering at the end of ``seconds`` of 50 Hz
+    LOCAL_POSITION_NED at 5 m, level and armed, moving at ``speed(i)`` m/s (north) at sample i."""
+    cfg = ServiceConfig(connection="udpin:127.0.0.1:0", airframe=BASE, base=BASE, models=(SDP,),
+                        events_dir=tmp_path / f"events-{time.monotonic_ns()}")
+    svc = Service(cfg)
+    svc.vehicle.heartbeat = Heartbeat(2, 12, 128 | 1, 0, 4)  # a quadrotor on PX4, armed
+    svc.vehicle.attitude = Attitude(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    n = int(seconds * 50)
+    for i in range(n):
+        svc._settle(LocalPositionNed(1000 + 20 * i, 0.0, 0.0, -5.0, speed(i), 0.0, 0.0))
+    return svc._hovering_at((1000 + 20 * (n - 1)) * 1000.0)[0]
+
+
+def test_a_gps_hover_that_wanders_is_hovering_and_a_vehicle_moving_or_knocked_is_not(tmp_path: Path) -> None:
+    """The gate's hover: the speed's mean over the profile's settle time under its 0.3 m/s, no
+    sample over three times that. A GPS hover's velocity estimate wanders (PX4 SIH's: 0.17 m/s
+    median, 0.45 at the 99th percentile, over 0.3 in 22 % of its samples) and is hovering; a
+    steady 0.4 m/s drift, or a knock at 1.2 m/s within the window, is not."""
+    import math
+
+    def wander(i: int) -> float:  # 0.1-0.45 m/s, over 0.3 m/s a quarter of the time
+        return 0.175 + 0.275 * math.sin(i * 0.37) ** 8 if i % 3 else 0.1
+
+    assert _settled_after(tmp_path, wander)
+    assert _settled_after(tmp_path, lambda i: 0.05)
+    assert not _settled_after(tmp_path, lambda i: 0.4)
+    assert not _settled_after(tmp_path, lambda i: 1.2 if i == 105 else 0.05)  # 1.9 s before the end
 
 def test_an_autopilot_reboot_is_survived(tmp_path: Path) -> None:
     async def reboot(fake: FakeAutopilot, svc: Service) -> None:

@@ -162,6 +162,8 @@ class Px4Sitl:
             if m is None or m.get_srcSystem() != self.system_id:
                 continue
             kind = m.get_type()
+            if kind == "HEARTBEAT" and m.get_srcComponent() != 1:
+                continue  # PX4's other components (its camera, gimbal links) beat with mode 0
             with self._lock:
                 self._latest[kind] = m
                 t = getattr(m, "time_boot_ms", None)

@@ -3,20 +3,21 @@ quadrotor, 1 kg), the test's harness as the GCS on PX4's GCS link, the base prof
 quad: no PX4 SITL profile has been identified yet) and the shipped SDP model. PX4 answers the
 commands, runs its gripper (payload_deliverer) and flies its own physics.
 
-One PX4 per module, taken off to its AUTO.LOITER hover at 5 m once. Skipped with one line
-where no PX4 SITL is found.
+One PX4 per module, taken off to its AUTO.LOITER hover at 5 m once (the last test lands it).
+Skipped with one line where no PX4 SITL is found.
 
-No pull is asserted here: SIH's hover drifts ±0.4 m in altitude over tens of seconds (its
-GPS and barometer noise through EKF2; hover declared 34 s after take-off in one recording),
-and with the base profile (no PX4 SITL profile has been identified) the shipped SDP, in four
-runs of ``bench/service_sitl.py --autopilot px4``, found all 13 pulls that came after the
-first, but missed the first pull after take-off three times, and once released on the drift
-3.3 s before it (and fired again 16 s after one). A test of it would be a coin toss; the
-bench measures it (docs/service.md).
+A pull is asserted only where it does not matter which pull the service acts on. SIH's hover
+drifts ±0.4 m in altitude over tens of seconds (its GPS and barometer noise through EKF2), and
+with the base profile (no PX4 SITL profile has been identified: docs/identify.md) the shipped
+SDP, in four runs of ``bench/service_sitl.py --autopilot px4``, found all 13 pulls that came
+after the first, but missed the first pull after take-off three times, and once released on the
+drift 3.3 s before it. So the person pulls again, up to :data:`PULLS` times, until the service
+releases; pull start → release is measured by the bench (docs/service.md), not asserted here.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -27,6 +28,10 @@ from companion.sim.px4 import Px4Sitl, find_launcher
 
 BASE = ROOT / "airframes" / "qdrone-base.yaml"
 _CMD_DO_GRIPPER = 211
+_CMD_NAV_LAND = 21
+HOLD_S = 3.0  # the base profile's hold.time_s
+PULLS = 4
+PULL_KG = 0.5  # SIH_MASS added: about 5 N down, for 1.5 s
 
 
 @pytest.fixture(scope="module")
@@ -41,6 +46,7 @@ def px4(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Px4Sitl]:
 
 @pytest.fixture
 def service(px4: Px4Sitl, tmp_path: Path) -> Iterator[CompanionRun]:
+    """PX4 in its AUTO.LOITER hover, the payload grabbed; a fresh service, ready."""
     assert px4.command_long(_CMD_DO_GRIPPER, 1, 1) == 0, "the GCS could not grab the payload"
     with CompanionRun(px4.companion_connection, tmp_path / "service", airframe=BASE) as run:
         run.wait_state("ready", timeout_s=60.0)
@@ -66,10 +72,26 @@ def test_ready_in_auto_loiter_on_what_px4_delivers(px4: Px4Sitl, service: Compan
     assert slow == [], slow
 
 
-def test_landing_releases_nothing(px4: Px4Sitl, service: CompanionRun) -> None:
-    """NAV_LAND: PX4 lands and disarms itself; the service follows it to on_ground and sends
-    no release."""
-    px4.land()
-    service.wait_state("on_ground", timeout_s=30.0)
-    assert service.events("released") == []
-    assert not [e for e in service.events("command") if e["detail"].get("command") == _CMD_DO_GRIPPER]
+def test_the_gcs_landing_the_vehicle_during_the_hold_wins(px4: Px4Sitl, service: CompanionRun) -> None:
+    """A pull is released (DO_GRIPPER ACCEPTED after PX4's gripper time) and held in
+    AUTO.LOITER; during the hold the ground station lands the vehicle. The service does not take
+    AUTO.LOITER back from it, and says so. The person pulls again, up to four times, until the
+    service releases (SIH's drift: the module doc); whichever pull it released on, the hold and
+    the landing are the same."""
+    px4.sleep_sim(5.0)
+    for _ in range(PULLS):
+        px4.pull(PULL_KG, hold_s=1.5)
+        px4.sleep_sim(1.0)
+        if service.events("released"):
+            break
+    service.wait_event("released", 10.0)
+    assert px4.command_long(_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == 0
+    said = service.wait_event("command", HOLD_S + 10.0,
+                              lambda e: "changed by someone else" in str(e["detail"].get("what")))
+    assert "AUTO.LAND" in said["detail"]["what"] and "AUTO.LOITER not restored" in said["detail"]["what"]
+    assert px4.mode == "AUTO.LAND"
+    acks = [str(e["detail"].get("what")) for e in service.events("ack")]
+    assert not [a for a in acks if "give control back" in a], acks
+    px4.wait(lambda: not px4.armed, 60.0, "landed and disarmed")  # the landing went on to the end
+    assert px4.mode == "AUTO.LAND" or not [e for e in service.events("command")
+                                            if "give control back" in str(e["detail"].get("what"))]
