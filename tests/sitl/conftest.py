@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.sim.ardupilot import ArduCopterSitl, find_launcher
+from companion.sim.ardupilot import ArduCopterSitl, find_launcher, free_instance
 
 HERE = Path(__file__).resolve().parent
 MAX_INSTANCES = 20
@@ -74,3 +74,16 @@ def sitl_factory(tmp_path: Path) -> Iterator[SitlFactory]:
     finally:
         for sitl in reversed(started):
             sitl.close()
+
+
+def hovering_quad(tmp_path_factory: pytest.TempPathFactory, name: str,
+                  height_m: float) -> Iterator[ArduCopterSitl]:
+    """For a module fixture: the + quad on the lowest free instance, booted to a GUIDED hover at
+    ``height_m``; skipped with one line where no SITL is found."""
+    launcher, reason = find_launcher()
+    if launcher is None:
+        pytest.skip(reason)
+    with ArduCopterSitl(launcher, tmp_path_factory.mktemp(name), frame="+",
+                        instance=free_instance(MAX_INSTANCES)) as s:
+        s.hover(height_m)
+        yield s

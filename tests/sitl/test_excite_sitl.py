@@ -14,11 +14,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from conftest import MAX_INSTANCES
+from conftest import hovering_quad
 
 from companion.excite import ExcitationReport, fly_excitation
 from companion.messages import Attitude, Heartbeat, LocalPositionNed, ParamValue, SetPositionTargetLocalNed
-from companion.sim.ardupilot import COPTER_MODES, ArduCopterSitl, find_launcher, free_instance
+from companion.sim.ardupilot import COPTER_MODES, ArduCopterSitl
 from companion.tlog import TlogRecord, read_tlog
 
 OURS = 191  # the companion's component id
@@ -27,13 +27,7 @@ HEIGHT_M = 5.0
 
 @pytest.fixture(scope="module")
 def quad(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ArduCopterSitl]:
-    launcher, reason = find_launcher()
-    if launcher is None:
-        pytest.skip(reason)
-    with ArduCopterSitl(launcher, tmp_path_factory.mktemp("sitl-excite"), frame="+",
-                        instance=free_instance(MAX_INSTANCES)) as s:
-        s.hover(HEIGHT_M)
-        yield s
+    yield from hovering_quad(tmp_path_factory, "sitl-excite", HEIGHT_M)
 
 
 @pytest.fixture

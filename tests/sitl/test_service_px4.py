@@ -11,7 +11,7 @@ drifts ±0.4 m in altitude over tens of seconds (its GPS and barometer noise thr
 with the base profile (no PX4 SITL profile has been identified: docs/identify.md) the shipped
 SDP, in four runs of ``bench/service_sitl.py --autopilot px4``, found all 13 pulls that came
 after the first, but missed the first pull after take-off three times, and once released on the
-drift 3.3 s before it. So the person pulls again, up to :data:`PULLS` times, until the service
+drift 3.3 s before it. So the person pulls again, up to :data:`px4_run.PULLS` times, until the service
 releases; pull start → release is measured by the bench (docs/service.md), not asserted here.
 """
 
@@ -22,26 +22,19 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from companion_run import ROOT, CompanionRun
+from companion_run import CompanionRun
+from px4_run import BASE, hovering_px4, pull_until
 
-from companion.sim.px4 import Px4Sitl, find_launcher
+from companion.sim.px4 import Px4Sitl
 
-BASE = ROOT / "airframes" / "qdrone-base.yaml"
 _CMD_DO_GRIPPER = 211
 _CMD_NAV_LAND = 21
 HOLD_S = 3.0  # the base profile's hold.time_s
-PULLS = 4
-PULL_KG = 0.5  # SIH_MASS added: about 5 N down, for 1.5 s
 
 
 @pytest.fixture(scope="module")
 def px4(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Px4Sitl]:
-    launcher, reason = find_launcher()
-    if launcher is None:
-        pytest.skip(reason)
-    with Px4Sitl(launcher, tmp_path_factory.mktemp("px4")) as p:
-        p.hover()
-        yield p
+    yield from hovering_px4(tmp_path_factory, "px4")
 
 
 @pytest.fixture
@@ -79,11 +72,7 @@ def test_the_gcs_landing_the_vehicle_during_the_hold_wins(px4: Px4Sitl, service:
     service releases (SIH's drift: the module doc); whichever pull it released on, the hold and
     the landing are the same."""
     px4.sleep_sim(5.0)
-    for _ in range(PULLS):
-        px4.pull(PULL_KG, hold_s=1.5)
-        px4.sleep_sim(1.0)
-        if service.events("released"):
-            break
+    pull_until(px4, lambda: service.events("released"), after_s=1.0)
     service.wait_event("released", 10.0)
     assert px4.command_long(_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == 0
     said = service.wait_event("command", HOLD_S + 10.0,

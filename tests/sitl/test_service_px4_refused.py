@@ -16,24 +16,17 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from companion_run import ROOT, CompanionRun, Event
+from companion_run import CompanionRun, Event
+from px4_run import BASE, hovering_px4, pull_until
 
-from companion.sim.px4 import Px4Sitl, find_launcher
+from companion.sim.px4 import Px4Sitl
 
-BASE = ROOT / "airframes" / "qdrone-base.yaml"
 _CMD_DO_GRIPPER = 211
-PULLS = 4
-PULL_KG = 0.5  # SIH_MASS added: about 5 N down, for 1.5 s
 
 
 @pytest.fixture(scope="module")
 def px4(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Px4Sitl]:
-    launcher, reason = find_launcher()
-    if launcher is None:
-        pytest.skip(reason)
-    with Px4Sitl(launcher, tmp_path_factory.mktemp("px4-no-gripper"), params={"PD_GRIPPER_TYPE": -1}) as p:
-        p.hover()
-        yield p
+    yield from hovering_px4(tmp_path_factory, "px4-no-gripper", {"PD_GRIPPER_TYPE": -1})
 
 
 def test_a_px4_without_a_gripper_refuses_the_release_and_the_payload_is_reported_held(
@@ -44,11 +37,7 @@ def test_a_px4_without_a_gripper_refuses_the_release_and_the_payload_is_reported
         def refused(e: Event) -> bool:
             return bool(e["detail"].get("what") == "release failed")
 
-        for _ in range(PULLS):
-            px4.pull(PULL_KG, hold_s=1.5)
-            px4.sleep_sim(2.0)
-            if [e for e in service.events("error") if refused(e)]:
-                break
+        pull_until(px4, lambda: [e for e in service.events("error") if refused(e)], after_s=2.0)
         err = service.wait_event("error", 10.0, refused)
         assert err["severity"] == "critical" and err["detail"]["result"] != "accepted", err
         service.wait(lambda: "release failed: payload held" in str(

@@ -24,10 +24,10 @@ from pathlib import Path
 import conformance
 import pytest
 from companion_run import ROOT, CompanionRun, Relay
-from conftest import MAX_INSTANCES, find_launcher
+from conftest import hovering_quad
 from pymavlink.dialects.v20 import ardupilotmega
 
-from companion.sim.ardupilot import COPTER_MODES, ArduCopterSitl, free_instance, person_pull
+from companion.sim.ardupilot import COPTER_MODES, ArduCopterSitl, person_pull
 
 HEIGHT_M = 5.0
 CANNOT_MATCH: dict[str, str] = {}
@@ -41,13 +41,7 @@ _CMD_DO_GRIPPER = 211
 
 @pytest.fixture(scope="module")
 def sitl(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ArduCopterSitl]:
-    launcher, reason = find_launcher()
-    if launcher is None:
-        pytest.skip(reason)
-    with ArduCopterSitl(launcher, tmp_path_factory.mktemp("sitl-service"), frame="+",
-                        instance=free_instance(MAX_INSTANCES)) as s:
-        s.hover(HEIGHT_M)
-        yield s
+    yield from hovering_quad(tmp_path_factory, "sitl-service", HEIGHT_M)
 
 
 def servo8(sitl: ArduCopterSitl) -> int:
