@@ -50,11 +50,24 @@ GUIDED descent from 5 m to 0.7 m, with the latched altitude as e_z's reference, 
 and released the payload."""
 
 HOVER_AT_TARGET_M = 0.15
-"""Where the autopilot streams a trusted altitude target, a sample counts towards hover only
-within this of it: a vehicle still creeping into a commanded height (slower than the
-profile's speed limit) is not hovering yet. Measured on ArduCopter SITL: hover declared during
-the last metre of a GUIDED climb, and the climb's end (the vehicle below its target, rising
-back with thrust raised: a pull letting go) read as a pull."""
+"""Where the autopilot streams a trusted altitude target, hover needs the vehicle's mean
+distance from it over the settle window within this (and no sample over
+:data:`SPEED_PEAK_FACTOR` times it): a vehicle still creeping into a commanded height (slower
+than the profile's speed limit) is not hovering yet. Measured on ArduCopter SITL: hover declared
+during the last metre of a GUIDED climb, and the climb's end (the vehicle below its target,
+rising back with thrust raised: a pull letting go) read as a pull."""
+
+SPEED_PEAK_FACTOR = 3.0
+"""Hover (the latch's and the service's gate's): over the profile's ``hover_settle_s``, tilt
+under its ``max_tilt_deg`` at every sample; the speed's *mean* under ``max_speed_m_s`` and the
+mean distance from a trusted altitude target under :data:`HOVER_AT_TARGET_M`, with no sample
+of either over this factor times its limit. A GPS hover's estimate wanders: PX4 SITL's SIH quad
+in AUTO.LOITER, still over its target, read a speed of 0.17 m/s median (0.45 at the 99th
+percentile) in one flight and 0.38 (0.77) in another, over 0.3 m/s in 22 % and 67 % of the
+samples, and its altitude 0.09 m from the target median (0.46 at the 99th percentile). A limit
+on every sample refused all four pulls the SDP detected in one test flight, and held a service
+in ``hover_settling`` for a minute in another. A vehicle flying somewhere, or knocked, still
+is not hovering."""
 
 SETTLED_Z_M = 0.03
 """Hover is declared only over a window whose halves' mean altitudes agree to this: a vehicle
@@ -151,9 +164,11 @@ _OUTPUTS = ("e_z", "e_z_rate", "e_z_acc", "acc_norm", "tilt", "roll", "pitch", "
 class HoverLatch:
     """Declares hover and latches the references (altitude, yaw, yaw output).
 
-    Hover: horizontal and vertical speed below ``max_speed_m_s``, tilt below ``max_tilt_deg``
-    and, where a trusted altitude target is streamed, within :data:`HOVER_AT_TARGET_M` of it,
-    continuously for ``hover_settle_s``. The latch holds until :meth:`reset` (the service
+    Hover: over a window of ``hover_settle_s``, tilt below ``max_tilt_deg`` at every sample,
+    the mean speed below ``max_speed_m_s`` and, where a trusted altitude target is streamed,
+    the mean distance from it within :data:`HOVER_AT_TARGET_M`, no sample of either over
+    :data:`SPEED_PEAK_FACTOR` times its limit (:data:`SPEED_PEAK_FACTOR`'s measurements), and
+    the window's altitude stationary (:data:`SETTLED_Z_M`). The latch holds until :meth:`reset` (the service
     resets it when it leaves hover on purpose, after a release) or until the streamed target
     moves (:meth:`commanded`).
     """
@@ -168,6 +183,8 @@ class HoverLatch:
         self._acc: deque[float] = deque(maxlen=self.window)
         self._acc_d: deque[float] = deque(maxlen=self.window)
         self._vz: deque[float] = deque(maxlen=self.window)
+        self._speed: deque[float] = deque(maxlen=self.window)
+        self._off: deque[float] = deque(maxlen=self.window)  # from a trusted target; 0 without one
         self.rate_hz = rate_hz
         self.refs = References()
         self.declared_at_us: float | None = None
@@ -206,6 +223,14 @@ class HoverLatch:
         self._acc.clear()
         self._acc_d.clear()
         self._vz.clear()
+        self._speed.clear()
+        self._off.clear()
+
+    def _calm(self) -> bool:
+        """The whole window's mean speed and mean distance from the target within their limits."""
+        n = len(self._speed)
+        return sum(self._speed) / n <= self.safety.max_speed_m_s and \
+            sum(self._off) / n <= HOVER_AT_TARGET_M
 
     @property
     def hovering(self) -> bool:
@@ -238,9 +263,10 @@ class HoverLatch:
         f = batch.fields
         speed = np.sqrt(f["vx"] ** 2 + f["vy"] ** 2 + f["vz"] ** 2)
         acc_d, acc, eta = vertical_features(f["xacc"], f["yacc"], f["zacc"], f["roll"], f["pitch"])
-        ok = (speed <= self.safety.max_speed_m_s) & (eta <= math.radians(self.safety.max_tilt_deg))
-        off = np.abs(f["z"] - f["target_z"])  # NaN without a target: no constraint
-        ok &= ~((off <= TARGET_TRUST_M) & (off > HOVER_AT_TARGET_M))
+        off = np.abs(f["z"] - f["target_z"])
+        off = np.where(off <= TARGET_TRUST_M, off, 0.0)  # no target, or an untrusted one: no constraint
+        ok = (speed <= SPEED_PEAK_FACTOR * self.safety.max_speed_m_s) & \
+            (eta <= math.radians(self.safety.max_tilt_deg)) & (off <= SPEED_PEAK_FACTOR * HOVER_AT_TARGET_M)
         yaw_out = yaw_output(batch, self.motors)
         for i in range(len(batch)):
             if not ok[i]:
@@ -252,11 +278,16 @@ class HoverLatch:
             self._acc.append(float(acc[i]))
             self._acc_d.append(float(acc_d[i]))
             self._vz.append(float(f["vz"][i]))
+            self._speed.append(float(speed[i]))
+            self._off.append(float(off[i]))
             if len(self._z) == self.window:
+                if not self._calm():
+                    continue  # the window slides on, a sample at a time
                 if not self._stationary():
                     # still settling (the tail of a take-off or a commanded move): drop the
                     # older half and judge again once the window is whole
-                    for q in (self._z, self._yaw, self._out, self._acc, self._acc_d, self._vz):
+                    for q in (self._z, self._yaw, self._out, self._acc, self._acc_d, self._vz,
+                              self._speed, self._off):
                         for _ in range(self.window // 2):
                             q.popleft()
                     continue

@@ -57,6 +57,7 @@ from typing import TYPE_CHECKING, Any
 from companion import vehicle
 from companion.errors import ConfigError, LinkError
 from companion.events import Event, EventLog
+from companion.features import SPEED_PEAK_FACTOR  # the gate and the latch: one rule of hover
 from companion.health import write_status
 from companion.interaction import DetectionPath, Finding
 from companion.link import (
@@ -109,13 +110,6 @@ REQUIRED_STREAMS = {MSG_ID_ATTITUDE: "ATTITUDE", MSG_ID_LOCAL_POSITION_NED: "LOC
                     MSG_ID_HIGHRES_IMU: "HIGHRES_IMU"}
 MAV_FRAME_LOCAL_NED = 1
 ONSET_LOOKBACK_S = 1.5
-SPEED_PEAK_FACTOR = 3.0
-"""Settled (the gate's "hovering"): over the profile's ``hover_settle_s``, tilt under its
-``max_tilt_deg``, height over its minimum, armed, at every sample; and the speed's *mean* under
-``max_speed_m_s``, with no sample over this factor times it. A GPS hover's velocity estimate
-wanders: PX4 SITL's SIH quad in AUTO.LOITER reads 0.17 m/s median, 0.45 m/s at the 99th
-percentile, over 0.3 m/s in 22 % of its samples, and a limit on every sample refused all four
-pulls it detected in one test flight. A vehicle flying somewhere, or knocked, still is not."""
 FIRST_HEALTH_S = 5.0  # telemetry unhealthy since start this long: said (the health event)
 HEARTBEAT_STALE_S = 3.5  # three 1 Hz heartbeats missed: armed and mode are no longer known
 _POSITION_ONLY = 0b0000_1101_1111_1000  # SET_POSITION_TARGET type_mask: use x, y, z (and yaw)

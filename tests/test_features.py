@@ -159,11 +159,32 @@ def test_hover_is_not_declared_while_the_vehicle_creeps_into_its_target() -> Non
     rate = 1000.0
     n = int(BASE.safety.hover_settle_s * rate)
     latch = HoverLatch(BASE.safety, BASE.motors, rate)
-    latch.update(batch(n=n + 10, z=-4.7, vz=-0.1, target_x=0.0, target_y=0.0, target_z=-5.0))
+    latch.update(batch(n=2 * n, z=-4.7, vz=-0.1, target_x=0.0, target_y=0.0, target_z=-5.0))
     assert not latch.hovering
-    assert latch.update(batch(n=n, z=-4.9, target_x=0.0, target_y=0.0, target_z=-5.0)) == n - 1
+    at = latch.update(batch(n=2 * n, z=-4.9, target_x=0.0, target_y=0.0, target_z=-5.0))
+    assert at is not None and latch.refs.z_ned == pytest.approx(-4.9)  # the creep's samples gone
     placeholder = HoverLatch(BASE.safety, BASE.motors, rate)
     assert placeholder.update(batch(n=n, z=-4.7, target_x=0.0, target_y=0.0, target_z=0.0)) == n - 1
+
+
+def test_a_gps_hover_whose_speed_estimate_wanders_is_a_hover_and_a_slow_flight_is_not() -> None:
+    """The speed's mean over the settle time is judged, not each sample: a still vehicle whose
+    velocity estimate wanders over the limit in a third of its samples (as PX4 SITL's GPS hover
+    does) is hovering; one flying along at 0.4 m/s, under 3x the limit at every sample, is not;
+    one knock over 3x the limit starts the settle time again."""
+    rate = 100.0
+    n = int(BASE.safety.hover_settle_s * rate)
+    limit = BASE.safety.max_speed_m_s
+    wander = batch(n=n, z=-5.0)
+    wander.fields["vx"][:] = np.where(np.arange(n) % 3 == 0, 1.5 * limit, 0.5 * limit)
+    latch = HoverLatch(BASE.safety, BASE.motors, rate)
+    assert latch.update(wander) == n - 1
+    flying = HoverLatch(BASE.safety, BASE.motors, rate)
+    assert flying.update(batch(n=3 * n, z=-5.0, vx=0.4)) is None and not flying.hovering
+    knocked = HoverLatch(BASE.safety, BASE.motors, rate)
+    still = batch(n=n + 50, z=-5.0)
+    still.fields["vx"][40] = 3.5 * limit
+    assert knocked.update(still) == 40 + n
 
 
 def test_the_accelerometer_bias_latched_is_not_the_tail_of_a_move() -> None:

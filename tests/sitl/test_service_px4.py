@@ -1,6 +1,6 @@
 """The service against a real PX4: ``companion run`` on PX4 SITL's onboard link (its SIH
-quadrotor, 1 kg), the test's harness as the GCS on PX4's GCS link, the base profile (a 1 kg PX4
-quad: no PX4 SITL profile has been identified yet) and the shipped SDP model. PX4 answers the
+quadrotor, 1 kg), the test's harness as the GCS on PX4's GCS link, the base profile with a GPS
+quad's hover speed limit (:func:`px4_run.sih_airframe`) and the shipped SDP model. PX4 answers the
 commands, runs its gripper (payload_deliverer) and flies its own physics.
 
 One PX4 per module, taken off to its AUTO.LOITER hover at 5 m once (the last test lands it).
@@ -18,12 +18,13 @@ releases; pull start → release is measured by the bench (docs/service.md), not
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from companion_run import CompanionRun
-from px4_run import BASE, hovering_px4, pull_until
+from px4_run import hovering_px4, pull_until, sih_airframe
 
 from companion.sim.px4 import Px4Sitl
 
@@ -41,7 +42,7 @@ def px4(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Px4Sitl]:
 def service(px4: Px4Sitl, tmp_path: Path) -> Iterator[CompanionRun]:
     """PX4 in its AUTO.LOITER hover, the payload grabbed; a fresh service, ready."""
     assert px4.command_long(_CMD_DO_GRIPPER, 1, 1) == 0, "the GCS could not grab the payload"
-    with CompanionRun(px4.companion_connection, tmp_path / "service", airframe=BASE) as run:
+    with CompanionRun(px4.companion_connection, tmp_path / "service", airframe=sih_airframe(tmp_path)) as run:
         run.wait_state("ready", timeout_s=60.0)
         yield run
 
@@ -72,8 +73,12 @@ def test_the_gcs_landing_the_vehicle_during_the_hold_wins(px4: Px4Sitl, service:
     service releases (SIH's drift: the module doc); whichever pull it released on, the hold and
     the landing are the same."""
     px4.sleep_sim(5.0)
-    pull_until(px4, lambda: service.events("released"), after_s=1.0)
-    service.wait_event("released", 10.0)
+    # the person pulls in a thread of their own, so the ground station lands at once on the
+    # release, inside the 3 s hold (on the wall clock), however slow PX4's lockstep runs
+    person = threading.Thread(target=pull_until, args=(px4, lambda: service.events("released"), 1.0),
+                              daemon=True)
+    person.start()
+    service.wait_event("released", 120.0)
     assert px4.command_long(_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == 0
     said = service.wait_event("command", HOLD_S + 10.0,
                               lambda e: "changed by someone else" in str(e["detail"].get("what")))
@@ -84,3 +89,4 @@ def test_the_gcs_landing_the_vehicle_during_the_hold_wins(px4: Px4Sitl, service:
     px4.wait(lambda: not px4.armed, 60.0, "landed and disarmed")  # the landing went on to the end
     assert px4.mode == "AUTO.LAND" or not [e for e in service.events("command")
                                             if "give control back" in str(e["detail"].get("what"))]
+    person.join(60.0)

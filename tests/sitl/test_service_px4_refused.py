@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 from companion_run import CompanionRun, Event
-from px4_run import BASE, hovering_px4, pull_until
+from px4_run import hovering_px4, pull_until, sih_airframe
 
 from companion.sim.px4 import Px4Sitl
 
@@ -31,7 +31,8 @@ def px4(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Px4Sitl]:
 
 def test_a_px4_without_a_gripper_refuses_the_release_and_the_payload_is_reported_held(
         px4: Px4Sitl, tmp_path: Path) -> None:
-    with CompanionRun(px4.companion_connection, tmp_path / "service", airframe=BASE) as service:
+    air = sih_airframe(tmp_path)
+    with CompanionRun(px4.companion_connection, tmp_path / "service", airframe=air) as service:
         service.wait_state("ready", timeout_s=60.0)
         px4.sleep_sim(5.0)  # SIH's hover settles a little more after take-off
         def refused(e: Event) -> bool:
@@ -53,7 +54,8 @@ def test_landing_releases_nothing(px4: Px4Sitl, tmp_path: Path) -> None:
     no release. (Here, after the refusal, rather than beside the hold test: each lands the
     vehicle, and a PX4 taken off again after landing went on landing.)"""
     px4.command_long(_CMD_DO_GRIPPER, 1, 1)  # no gripper: refused, as the payload stays
-    with CompanionRun(px4.companion_connection, tmp_path / "service", airframe=BASE) as service:
+    air = sih_airframe(tmp_path)
+    with CompanionRun(px4.companion_connection, tmp_path / "service", airframe=air) as service:
         service.wait_state("ready", timeout_s=60.0)
         px4.land()
         service.wait_state("on_ground", timeout_s=30.0)
