@@ -674,6 +674,10 @@ class Service:
         if stale:
             if self.state == "ready":
                 self._set_state("hover_settling", "telemetry: " + ", ".join(stale))
+            elif self.state == "waiting_for_autopilot" and not v.armed:
+                # the HEARTBEAT says disarmed, whatever else is missing (a rebooted ArduCopter
+                # streams no position until its EKF has an origin, ~40 s)
+                self._set_state("on_ground", "disarmed")
             return
         if self.state == "ready" and slow:
             self._set_state("hover_settling", "telemetry: " + ", ".join(slow))

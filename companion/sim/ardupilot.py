@@ -111,6 +111,7 @@ _CMD_DO_SET_MODE = 176
 _CMD_NAV_TAKEOFF = 22
 _CMD_ARM_DISARM = 400
 _CMD_SET_MESSAGE_INTERVAL = 511
+_CMD_PREFLIGHT_REBOOT_SHUTDOWN = 246
 _MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 _MODE_FLAG_SAFETY_ARMED = 128
 _RESULT_ACCEPTED = 0
@@ -192,6 +193,7 @@ class ArduCopterSitl:
         self._conn: Any = None
         self._reader: threading.Thread | None = None
         self._stop = threading.Event()
+        self._rebooting = threading.Event()  # the TCP close that comes is SITL restarting
         self._send_lock = threading.Lock()
         self._cond = threading.Condition()
         # everything below is written by the reader thread under self._cond
@@ -211,6 +213,7 @@ class ArduCopterSitl:
         self._tlog: BinaryIO | None = None
         self._tlog_records = 0
         self._bad_frames = 0
+        self._connections = 0  # TCP connections to SITL so far (a reboot makes a new one)
         # flight state kept by the caller's thread
         self._ground_z: float | None = None
         self._hover_xy: tuple[float, float] | None = None
@@ -313,23 +316,31 @@ class ArduCopterSitl:
             if self._proc.poll() is not None:
                 raise SitlError(f"SITL exited with code {self._proc.returncode} at start{self._tail()}")
             try:
-                self._conn = mavutil.mavlink_connection(
+                conn = mavutil.mavlink_connection(
                     f"tcp:127.0.0.1:{self.gcs_port}",
                     source_system=255,
                     source_component=190,
                     retries=0,
                     autoreconnect=False,
                 )
-                # MAVLink 2 from the first byte, without mavutil's switch on the first v2 frame
-                # (which sets MAVLINK20 in os.environ and swaps its module-wide dialect)
-                self._conn.mav = ardupilotmega.MAVLink(self._conn, srcSystem=255, srcComponent=190)
-                self._conn.mav.robust_parsing = True
-                self._conn.WIRE_PROTOCOL_VERSION = "2.0"
-                self._conn.first_byte = False
-                return
             except OSError as e:
                 last = e
                 time.sleep(0.2)
+                continue
+            # MAVLink 2 from the first byte, without mavutil's switch on the first v2 frame
+            # (which sets MAVLINK20 in os.environ and swaps its module-wide dialect)
+            conn.mav = ardupilotmega.MAVLink(conn, srcSystem=255, srcComponent=190)
+            conn.mav.robust_parsing = True
+            conn.WIRE_PROTOCOL_VERSION = "2.0"
+            conn.first_byte = False
+            with self._send_lock:
+                old, self._conn = self._conn, conn
+            if old is not None:
+                with contextlib.suppress(OSError):
+                    old.close()
+            with self._cond:
+                self._connections += 1
+            return
         raise SitlError(
             f"no TCP listener on {self.gcs_port} after {self.connect_timeout_s:.0f} s ({last}){self._tail()}"
         )
@@ -390,8 +401,20 @@ class ArduCopterSitl:
                     data = sock.recv(65536)
                 except BlockingIOError:
                     continue
+                except OSError:
+                    if not self._rebooting.is_set():
+                        raise
+                    data = b""
                 if not data:
-                    raise SitlError("SITL closed the TCP connection")
+                    if not self._rebooting.is_set():
+                        raise SitlError("SITL closed the TCP connection")
+                    # SITL restarts its own process (execv: the same PID) and listens again
+                    with self._cond:
+                        self._latest.clear()
+                        self._clock_ms = 0
+                    self._connect()
+                    sock = self._conn.port
+                    continue
                 msgs = self._conn.mav.parse_buffer(data) or []
                 stamp = time.time_ns() // 1000  # tlogs are stamped in µs since 1970 (MAVProxy, QGC)
                 with self._cond:
@@ -723,6 +746,41 @@ class ArduCopterSitl:
         if pos is None:
             return None
         return (self._ground_z if self._ground_z is not None else 0.0) - float(pos.z)
+
+    def reboot(self, timeout_s: float = 60.0) -> None:
+        """Reboot the autopilot (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN 1) and follow it: SITL
+        restarts its process, which closes its TCP ports and opens them again; the GCS link
+        connects again. Returns at the rebooted autopilot's first HEARTBEAT; its parameters are
+        kept, the vehicle is on the ground and the EKF starts again (arming is refused until it
+        has a position, as after boot). ArduPilot refuses a reboot while armed: land first.
+
+        Sent once, not resent: a resend that reached the new process would reboot it again."""
+        if self.armed:
+            raise SitlError("ArduPilot refuses a reboot while armed: land and disarm first")
+        with self._cond:
+            before, seq0 = self._connections, self._ack_seq
+        self._rebooting.set()
+        try:
+            self._send("command_long_send", self.target_system, self.target_component,
+                       _CMD_PREFLIGHT_REBOOT_SHUTDOWN, 0, 1, 0, 0, 0, 0, 0, 0)
+
+            def refused() -> int | None:
+                for seq, cmd, result in reversed(self._acks):
+                    if seq <= seq0:
+                        break
+                    if cmd == _CMD_PREFLIGHT_REBOOT_SHUTDOWN and result not in (_RESULT_ACCEPTED,
+                                                                                _RESULT_IN_PROGRESS):
+                        return int(result) + 1
+                return None
+
+            got = self._wait(lambda: refused() or (self._connections > before), timeout_s,
+                             "SITL to restart and listen again")
+            if got is not True:
+                raise SitlError(f"the reboot was refused: {_result_name(int(got) - 1)}{self._tail()}")
+            self.wait_message("HEARTBEAT", timeout_s)
+        finally:
+            self._rebooting.clear()
+        self._ground_z = self._hover_xy = self._target_z = self._target_yaw = None
 
     def set_mode(self, mode: str | int, timeout_s: float = 15.0) -> None:
         """Switch to ``mode`` (a name of :data:`COPTER_MODES` or a number) and see it in HEARTBEAT."""

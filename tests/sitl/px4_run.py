@@ -34,10 +34,19 @@ the samples over the base's 0.3; another flight: median 0.17), while its positio
 whole minute a test waited."""
 
 
-def sih_airframe(folder: Path) -> Path:
-    """The base profile with :data:`SIH_MAX_SPEED_M_S`, written in ``folder``."""
+READY_S = 90.0
+"""How long a fresh service may take to be ready in SIH's hover: 10–31 s measured (the latch's
+stationarity, :data:`companion.features.SETTLED_Z_M`, waits for a window in which the altitude
+estimate's wander pauses)."""
+
+
+def sih_airframe(folder: Path, hold: str | None = None) -> Path:
+    """The base profile with :data:`SIH_MAX_SPEED_M_S` (and the ``hold`` method, where given),
+    written in ``folder``."""
     data = yaml.safe_load(BASE.read_text())
     data["safety"]["max_speed_m_s"] = SIH_MAX_SPEED_M_S
+    if hold is not None:
+        data["hold"]["method"] = hold
     data["description"] += f"; hover speed limit {SIH_MAX_SPEED_M_S:g} m/s for SIH's GPS hover"
     out = folder / "qdrone-base-sih.yaml"
     out.write_text(yaml.safe_dump(data, sort_keys=False))

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pytest
 from companion_run import CompanionRun
-from px4_run import hovering_px4, pull_until, sih_airframe
+from px4_run import READY_S, hovering_px4, pull_until, sih_airframe
 
 from companion.sim.px4 import Px4Sitl
 
@@ -43,7 +43,7 @@ def service(px4: Px4Sitl, tmp_path: Path) -> Iterator[CompanionRun]:
     """PX4 in its AUTO.LOITER hover, the payload grabbed; a fresh service, ready."""
     assert px4.command_long(_CMD_DO_GRIPPER, 1, 1) == 0, "the GCS could not grab the payload"
     with CompanionRun(px4.companion_connection, tmp_path / "service", airframe=sih_airframe(tmp_path)) as run:
-        run.wait_state("ready", timeout_s=60.0)
+        run.wait_state("ready", timeout_s=READY_S)
         yield run
 
 
@@ -64,6 +64,28 @@ def test_ready_in_auto_loiter_on_what_px4_delivers(px4: Px4Sitl, service: Compan
     # no flapping on the rates (a detection in SIH's drifting hover is another matter: the module doc)
     slow = [e for e in service.events("state") if "telemetry" in str(e["detail"].get("why"))]
     assert slow == [], slow
+
+
+def test_a_reposition_hold_is_accepted_and_the_pull_released(px4: Px4Sitl, tmp_path: Path) -> None:
+    """A profile whose hold is ``reposition``: on a pull the service sends DO_REPOSITION (the
+    change-mode flag, no position: where the vehicle is), PX4 accepts it and holds in
+    AUTO.LOITER, the gripper releases on its final ACCEPTED; after the hold the mode is the one
+    before, so nothing is sent back and nothing is said changed."""
+    assert px4.command_long(_CMD_DO_GRIPPER, 1, 1) == 0, "the GCS could not grab the payload"
+    with CompanionRun(px4.companion_connection, tmp_path / "service",
+                      airframe=sih_airframe(tmp_path, hold="reposition")) as run:
+        run.wait_state("ready", timeout_s=READY_S)
+        pull_until(px4, lambda: run.events("released"), after_s=1.0)
+        run.wait_event("released", 10.0)
+        acks = {str(e["detail"]["what"]): e["detail"]["result"] for e in run.events("ack")}
+        assert acks.get("hold (DO_REPOSITION)") == "accepted", acks
+        assert acks.get("release (DO_GRIPPER)") == "accepted", acks
+        assert px4.mode == "AUTO.LOITER"
+        px4.sleep_sim(HOLD_S + 1.0)
+        run.wait_state("released", timeout_s=5.0)
+        said = [str(e["detail"].get("what")) for e in run.events("command")]
+        assert not [w for w in said if "give control back" in w or "changed by someone else" in w], said
+        assert px4.mode == "AUTO.LOITER"
 
 
 def test_the_gcs_landing_the_vehicle_during_the_hold_wins(px4: Px4Sitl, service: CompanionRun) -> None:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 from companion_run import CompanionRun, Event
-from px4_run import hovering_px4, pull_until, sih_airframe
+from px4_run import READY_S, hovering_px4, pull_until, sih_airframe
 
 from companion.sim.px4 import Px4Sitl
 
@@ -33,7 +33,7 @@ def test_a_px4_without_a_gripper_refuses_the_release_and_the_payload_is_reported
         px4: Px4Sitl, tmp_path: Path) -> None:
     air = sih_airframe(tmp_path)
     with CompanionRun(px4.companion_connection, tmp_path / "service", airframe=air) as service:
-        service.wait_state("ready", timeout_s=60.0)
+        service.wait_state("ready", timeout_s=READY_S)
         px4.sleep_sim(5.0)  # SIH's hover settles a little more after take-off
         def refused(e: Event) -> bool:
             return bool(e["detail"].get("what") == "release failed")
@@ -56,7 +56,7 @@ def test_landing_releases_nothing(px4: Px4Sitl, tmp_path: Path) -> None:
     px4.command_long(_CMD_DO_GRIPPER, 1, 1)  # no gripper: refused, as the payload stays
     air = sih_airframe(tmp_path)
     with CompanionRun(px4.companion_connection, tmp_path / "service", airframe=air) as service:
-        service.wait_state("ready", timeout_s=60.0)
+        service.wait_state("ready", timeout_s=READY_S)
         px4.land()
         service.wait_state("on_ground", timeout_s=30.0)
         assert service.events("released") == []

@@ -198,14 +198,14 @@ def test_rates_reset_on_its_link_and_a_cut_link_are_noticed_and_the_next_pull_re
     try:
         with CompanionRun(relay.connection, tmp_path / "service") as run:
             run.wait_state("ready", timeout_s=60.0)
-            asked_before = len(attitude_asked(run))
+            asked_before = len(asked_for(run, "ATTITUDE"))
             gcs = ardupilotmega.MAVLink(None, srcSystem=255, srcComponent=190)
             relay.inject(gcs.command_long_encode(1, 1, 511, 0, 30, 100_000, 0, 0, 0, 0, 0).pack(gcs))
             slow = run.wait_event("health", 15.0, lambda e: any(
                 str(p).startswith("ATTITUDE at") and "needed" in str(p)
                 for p in e["detail"].get("problems", [])))
             assert slow["detail"]["telemetry"] == "unhealthy"
-            run.wait(lambda: len(attitude_asked(run)) > asked_before, 15.0, "ATTITUDE asked for again")
+            run.wait(lambda: len(asked_for(run, "ATTITUDE")) > asked_before, 15.0, "ATTITUDE asked for again")
             run.wait_state("ready", timeout_s=30.0)
             assert run.status()["streams"]["ATTITUDE"]["rate_hz"] >= 50
             relay.cut()
@@ -222,9 +222,9 @@ def test_rates_reset_on_its_link_and_a_cut_link_are_noticed_and_the_next_pull_re
         relay.close()
 
 
-def attitude_asked(run: CompanionRun) -> list[dict[str, object]]:
+def asked_for(run: CompanionRun, stream: str) -> list[dict[str, object]]:
     return [e for e in run.events("link") if e["detail"].get("notice") == "rate_requested"
-            and e["detail"].get("stream") == "ATTITUDE"]
+            and e["detail"].get("stream") == stream]
 
 
 def test_a_refused_gripper_is_reported_and_the_payload_still_held(
@@ -313,3 +313,35 @@ def test_landing_releases_nothing(sitl: ArduCopterSitl, service: CompanionRun) -
     assert released(service) == [] and gripper_commands(service) == []
     assert servo8(sitl) == SERVO_GRAB
     assert math.isfinite(sitl.height)
+
+
+def test_an_autopilot_reboot_is_followed_and_its_streams_asked_for_again(
+        sitl: ArduCopterSitl, tmp_path: Path) -> None:
+    """On the ground (ArduPilot refuses a reboot while armed; the landing test before this one
+    put it there) the ground station reboots the autopilot: SITL restarts its process and
+    closes its ports. The service says the link was lost, connects again, says the autopilot
+    rebooted, asks for its streams again (a rebooted ArduCopter streams nothing on the
+    companion port until asked) and gets them, and stays on the ground with nothing sent to
+    the gripper."""
+    if sitl.armed:  # run on its own
+        sitl.set_mode("LAND")
+        sitl.wait_message("HEARTBEAT", 120.0, lambda hb: not hb.base_mode & 128)
+    with CompanionRun(sitl.companion_connection, tmp_path / "service") as run:
+        run.wait_state("on_ground", timeout_s=60.0)
+        asked = {name: len(asked_for(run, name)) for name in ("ATTITUDE", "HIGHRES_IMU")}
+        sitl.reboot()
+        run.wait_event("autopilot", 60.0, lambda e: e["detail"].get("what") == "reboot")
+        assert [e for e in run.events("link") if e["detail"].get("notice") in ("lost", "transport_closed")]
+        for name, before in asked.items():
+            run.wait(lambda name=name, before=before: len(asked_for(run, name)) > before, 30.0,
+                     f"{name} asked for again")
+
+        def delivered() -> bool:
+            streams = run.status().get("streams", {})
+            return all(streams.get(n, {}).get("rate_hz", 0) >= streams.get(n, {}).get("needed_hz", 1)
+                       for n in ("ATTITUDE", "HIGHRES_IMU"))
+
+        run.wait(delivered, 30.0, "ATTITUDE and HIGHRES_IMU delivered at their needed rates again")
+        run.wait_state("on_ground", timeout_s=10.0)  # disarmed, though its position is not back yet
+        assert released(run) == [] and gripper_commands(run) == []
+
