@@ -69,6 +69,15 @@ on every sample refused all four pulls the SDP detected in one test flight, and 
 in ``hover_settling`` for a minute in another. A vehicle flying somewhere, or knocked, still
 is not hovering."""
 
+JOLT_S = 0.25
+"""Hover also needs, at every sample, the velocity within ``max_speed_m_s`` of what it was this
+long before: a knock jolts the velocity in a tenth of a second, a GPS estimate wanders slowly.
+Measured: on the base in the simulator, a knock of 11 N for 0.18 s passed the window's mean
+speed and its 3x peak, the latch took its acceleration into the references (a vertical
+acceleration bias of 0.33 m/s² where a still hover gives 0.04), and the SDP fired 0.17 s
+after the declaration; PX4 SITL's SIH hover, whose speed estimate wanders to 0.8 m/s, changed
+its velocity by at most 0.23 m/s in any 0.25 s (p99 0.17)."""
+
 SETTLED_Z_M = 0.03
 """Hover is declared only over a window whose halves' mean altitudes agree to this: a vehicle
 easing into a hover is slow well before it has stopped. Measured on ArduCopter SITL: a window
@@ -185,6 +194,8 @@ class HoverLatch:
         self._vz: deque[float] = deque(maxlen=self.window)
         self._speed: deque[float] = deque(maxlen=self.window)
         self._off: deque[float] = deque(maxlen=self.window)  # from a trusted target; 0 without one
+        self._lag = max(1, round(JOLT_S * rate_hz))
+        self._v_before: deque[tuple[float, float, float]] = deque(maxlen=self._lag)  # the last velocities
         self.rate_hz = rate_hz
         self.refs = References()
         self.declared_at_us: float | None = None
@@ -193,6 +204,7 @@ class HoverLatch:
 
     def reset(self) -> None:
         self.restart_window()
+        self._v_before.clear()
         self.refs = References()
         self.declared_at_us = None
         self._target = None
@@ -267,6 +279,16 @@ class HoverLatch:
         off = np.where(off <= TARGET_TRUST_M, off, 0.0)  # no target, or an untrusted one: no constraint
         ok = (speed <= SPEED_PEAK_FACTOR * self.safety.max_speed_m_s) & \
             (eta <= math.radians(self.safety.max_tilt_deg)) & (off <= SPEED_PEAK_FACTOR * HOVER_AT_TARGET_M)
+        v = np.column_stack([f["vx"], f["vy"], f["vz"]])
+        before = np.asarray(self._v_before, dtype=float).reshape(-1, 3)
+        joined = np.vstack([before, v])
+        lag = np.full(len(v), np.nan)  # the velocity change over JOLT_S (NaN: not that much history)
+        start = len(before) - self._lag  # joined[i + len(before) - lag] is sample i's lagged velocity
+        idx = np.arange(len(v)) + start
+        have = idx >= 0
+        lag[have] = np.linalg.norm(joined[idx[have] + self._lag] - joined[idx[have]], axis=1)
+        ok &= ~(lag > self.safety.max_speed_m_s)
+        self._v_before.extend(map(tuple, v[-self._lag:].tolist()))
         yaw_out = yaw_output(batch, self.motors)
         for i in range(len(batch)):
             if not ok[i]:

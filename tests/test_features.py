@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.features import HoverLatch, References, compute, yaw_output
+from companion.features import JOLT_S, HoverLatch, References, compute, yaw_output
 from companion.frames import (
     GRAVITY,
     inertial_acceleration_ned,
@@ -122,9 +122,9 @@ def test_hover_latch_declares_after_settle_time_and_latches_mean_altitude() -> N
     n = int(BASE.safety.hover_settle_s * rate)
     moving = batch(n=500, vz=1.0, z=-0.5)
     assert latch.update(moving) is None and not latch.hovering
-    still = batch(n=n + 10, z=-1.5, yaw=0.25)
+    still = batch(n=n + 300, z=-1.5, yaw=0.25)
     i = latch.update(still)
-    assert i == n - 1 and latch.hovering
+    assert i == n - 1 + round(JOLT_S * rate) and latch.hovering  # the stop from 1 m/s: a jolt
     assert latch.refs.z_ned == pytest.approx(-1.5) and latch.refs.yaw == pytest.approx(0.25)
 
 
@@ -182,9 +182,32 @@ def test_a_gps_hover_whose_speed_estimate_wanders_is_a_hover_and_a_slow_flight_i
     flying = HoverLatch(BASE.safety, BASE.motors, rate)
     assert flying.update(batch(n=3 * n, z=-5.0, vx=0.4)) is None and not flying.hovering
     knocked = HoverLatch(BASE.safety, BASE.motors, rate)
-    still = batch(n=n + 50, z=-5.0)
+    still = batch(n=n + 100, z=-5.0)
     still.fields["vx"][40] = 3.5 * limit
-    assert knocked.update(still) == 40 + n
+    assert knocked.update(still) == 40 + round(JOLT_S * rate) + n  # the knock leaves the lag
+
+
+def test_a_jolt_in_the_velocity_starts_the_settle_time_again_and_a_slow_wander_does_not() -> None:
+    """A knock jolts the velocity by more than the speed limit within JOLT_S, though its speed
+    stays under 3x the limit and the window's mean under it: the latch starts again once the
+    jolt has left the JOLT_S lag. A wander as large, but over seconds, is no jolt."""
+    rate = 100.0
+    n = int(BASE.safety.hover_settle_s * rate)
+    lag = round(JOLT_S * rate)
+    limit = BASE.safety.max_speed_m_s
+    jolted = batch(n=2 * n, z=-5.0)
+    jolted.fields["vx"][40:45] = 1.3 * limit
+    latch = HoverLatch(BASE.safety, BASE.motors, rate)
+    assert latch.update(jolted) == 44 + lag + n
+    wander = batch(n=n, z=-5.0)
+    wander.fields["vx"][:] = 1.8 * limit * np.sin(np.linspace(0.0, math.pi, n))
+    assert HoverLatch(BASE.safety, BASE.motors, rate).update(wander) is None  # its mean is over
+    wander.fields["vx"][:] = 0.6 * limit * np.sin(np.linspace(0.0, 2 * math.pi, n)) ** 2
+    assert HoverLatch(BASE.safety, BASE.motors, rate).update(wander) == n - 1
+    half = HoverLatch(BASE.safety, BASE.motors, rate)  # the lag is kept from batch to batch
+    assert half.update(batch(n=lag, z=-5.0)) is None
+    step = batch(n=n, z=-5.0, vx=1.3 * limit)
+    assert half.update(step) is None
 
 
 def test_the_accelerometer_bias_latched_is_not_the_tail_of_a_move() -> None:
