@@ -176,10 +176,10 @@ class HoverLatch:
     Hover: over a window of ``hover_settle_s``, tilt below ``max_tilt_deg`` at every sample,
     the mean speed below ``max_speed_m_s`` and, where a trusted altitude target is streamed,
     the mean distance from it within :data:`HOVER_AT_TARGET_M`, no sample of either over
-    :data:`SPEED_PEAK_FACTOR` times its limit (:data:`SPEED_PEAK_FACTOR`'s measurements), and
-    the window's altitude stationary (:data:`SETTLED_Z_M`). The latch holds until :meth:`reset` (the service
-    resets it when it leaves hover on purpose, after a release) or until the streamed target
-    moves (:meth:`commanded`).
+    :data:`SPEED_PEAK_FACTOR` times its limit (:data:`SPEED_PEAK_FACTOR`'s measurements), no
+    jolt (:data:`JOLT_S`), and the window's altitude stationary (:data:`SETTLED_Z_M`). The
+    latch holds until :meth:`reset` (the service resets it when it leaves hover on purpose,
+    after a release) or until the streamed target moves (:meth:`commanded`).
     """
 
     def __init__(self, safety: Safety, motors: Motors, rate_hz: float) -> None:
