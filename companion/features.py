@@ -194,6 +194,7 @@ class HoverLatch:
         self._vz: deque[float] = deque(maxlen=self.window)
         self._speed: deque[float] = deque(maxlen=self.window)
         self._off: deque[float] = deque(maxlen=self.window)  # from a trusted target; 0 without one
+        self._speed_sum = self._off_sum = 0.0
         self._lag = max(1, round(JOLT_S * rate_hz))
         self._v_before: deque[tuple[float, float, float]] = deque(maxlen=self._lag)  # the last velocities
         self.rate_hz = rate_hz
@@ -237,12 +238,22 @@ class HoverLatch:
         self._vz.clear()
         self._speed.clear()
         self._off.clear()
+        self._speed_sum = self._off_sum = 0.0
 
     def _calm(self) -> bool:
-        """The whole window's mean speed and mean distance from the target within their limits."""
+        """The whole window's mean speed and mean distance from the target within their limits
+        (running sums: this is asked at every sample while the window slides)."""
         n = len(self._speed)
-        return sum(self._speed) / n <= self.safety.max_speed_m_s and \
-            sum(self._off) / n <= HOVER_AT_TARGET_M
+        return self._speed_sum / n <= self.safety.max_speed_m_s and self._off_sum / n <= HOVER_AT_TARGET_M
+
+    def _push(self, speed: float, off: float) -> None:
+        if len(self._speed) == self.window:
+            self._speed_sum -= self._speed[0]
+            self._off_sum -= self._off[0]
+        self._speed.append(speed)
+        self._off.append(off)
+        self._speed_sum += speed
+        self._off_sum += off
 
     @property
     def hovering(self) -> bool:
@@ -281,13 +292,10 @@ class HoverLatch:
             (eta <= math.radians(self.safety.max_tilt_deg)) & (off <= SPEED_PEAK_FACTOR * HOVER_AT_TARGET_M)
         v = np.column_stack([f["vx"], f["vy"], f["vz"]])
         before = np.asarray(self._v_before, dtype=float).reshape(-1, 3)
-        joined = np.vstack([before, v])
-        lag = np.full(len(v), np.nan)  # the velocity change over JOLT_S (NaN: not that much history)
-        start = len(before) - self._lag  # joined[i + len(before) - lag] is sample i's lagged velocity
-        idx = np.arange(len(v)) + start
-        have = idx >= 0
-        lag[have] = np.linalg.norm(joined[idx[have] + self._lag] - joined[idx[have]], axis=1)
-        ok &= ~(lag > self.safety.max_speed_m_s)
+        missing = np.full((self._lag - len(before), 3), np.nan)  # no history yet: no jolt known
+        joined = np.vstack([missing, before, v])
+        jolt = np.linalg.norm(joined[self._lag:] - joined[:-self._lag], axis=1)  # over JOLT_S
+        ok &= ~(jolt > self.safety.max_speed_m_s)
         self._v_before.extend(map(tuple, v[-self._lag:].tolist()))
         yaw_out = yaw_output(batch, self.motors)
         for i in range(len(batch)):
@@ -300,8 +308,7 @@ class HoverLatch:
             self._acc.append(float(acc[i]))
             self._acc_d.append(float(acc_d[i]))
             self._vz.append(float(f["vz"][i]))
-            self._speed.append(float(speed[i]))
-            self._off.append(float(off[i]))
+            self._push(float(speed[i]), float(off[i]))
             if len(self._z) == self.window:
                 if not self._calm():
                     continue  # the window slides on, a sample at a time
@@ -312,6 +319,7 @@ class HoverLatch:
                               self._speed, self._off):
                         for _ in range(self.window // 2):
                             q.popleft()
+                    self._speed_sum, self._off_sum = sum(self._speed), sum(self._off)
                     continue
                 yaws = np.unwrap(np.asarray(self._yaw))
                 out = np.asarray(self._out)
