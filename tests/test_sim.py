@@ -160,6 +160,27 @@ def test_wind_of_5_m_s_is_no_interaction_and_is_flown_through() -> None:
     assert np.max(np.abs(r.truth.pos_ned - r.truth.ref_ned)) < 1.0
 
 
+def test_a_knock_is_an_impact_and_a_push_never_presses_the_payload_down() -> None:
+    """Negatives are what a person never means as a handover: a knock strikes and is gone within
+    0.1 s, and a push points at most 20° below the horizontal (a downward press of a third of a
+    second is a hurried pull). Checked on the force actually applied, over many draws."""
+    knocks = pushes = 0
+    for seed in range(30):
+        r = simulate(BASE, "push+knock", seed, duration_s=12.0, ambient_air=False)
+        for e in r.events:
+            k = (r.truth.t >= e.t_start) & (r.truth.t < e.t_end)
+            f = r.truth.force_ned[k]
+            if e.kind == "knock":
+                knocks += 1
+                assert e.t_end - e.t_start <= 0.1 + 1e-9
+                assert np.all(f[:, 2] >= -1e-9)  # NED: down
+            elif e.kind == "push":
+                pushes += 1
+                down = f[:, 2] / np.maximum(np.linalg.norm(f, axis=1), 1e-12)
+                assert np.max(down) <= np.sin(np.radians(20.0)) + 1e-9
+    assert knocks >= 30 and pushes >= 30
+
+
 def test_move_moves_the_reference_at_10_cm_per_s() -> None:
     r = simulate(BASE, "move", 3, duration_s=12.0)
     speed = np.linalg.norm(r.truth.ref_vel_ned, axis=1)

@@ -10,10 +10,14 @@ reference into a :class:`Scene` on the simulation grid. The negatives the detect
 * ``wind`` — mean 0.5–5 m/s from a random direction, with Dryden-like gusts (first-order
   filtered noise, longitudinal, lateral and vertical) acting through rotor drag and quadratic
   body drag (both in :mod:`companion.sim.dynamics`);
-* ``push`` — random 3D direction, 1–10 N for 0.05–0.5 s at a random point of the frame;
+* ``push`` — 1–10 N for 0.05–0.5 s at a random point of the frame, from any direction but
+  never more than :data:`PUSH_DOWN_MAX_DEG` below the horizontal: a hand pushing the drone
+  away or up. A hand pressing the payload *down* for a third of a second is the handover's
+  own gesture, a hurried pull, and no detector can (or should) call it a negative;
 * ``collision`` — short and sharp, 0.01–0.08 s, 5–20 N, random direction, at a propeller tip;
-* ``knock`` — short downward knock on the payload, 4–15 N for 0.05–0.2 s: the hard negative
-  that looks like a pull;
+* ``knock`` — short downward knock on the payload, 4–15 N for :data:`KNOCK_S` (an impact: a
+  hand or an object strikes and bounces off within a tenth of a second): the hard negative
+  that dips the drone as a weak pull does;
 * ``brush`` — someone brushing past: 0.5–2 N sideways for 0.5–2 s plus a 0.02–0.08 N·m yaw
   torque;
 * ``move`` — slow commanded motion: the position reference moves at 0.1 m/s in a random
@@ -36,6 +40,8 @@ Array = NDArray[np.float64]
 
 __all__ = [
     "DISTURBANCES",
+    "KNOCK_S",
+    "PUSH_DOWN_MAX_DEG",
     "AmbientConfig",
     "Event",
     "Scene",
@@ -45,6 +51,16 @@ __all__ = [
 ]
 
 DISTURBANCES = ("wind", "push", "collision", "knock", "brush", "move")
+
+KNOCK_S = (0.02, 0.1)
+"""A knock's contact (s): an impact. Until 2026-12-22 knocks lasted up to 0.2 s at up to 15 N,
+1.9 N·s: a downward jab as long as half a hurried pull, and the networks trained on it learnt
+to refuse short pulls (the blind judge's 0.3 s tugs that drew the base down 20 cm)."""
+
+PUSH_DOWN_MAX_DEG = 20.0
+"""How far below the horizontal a push may point. Until 2026-12-22 pushes came from anywhere on
+the sphere, so a negative could be a 10 N downward half sine of 0.5 s: a pull by any other name,
+labelled a negative."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -174,7 +190,7 @@ def add_disturbance(scene: Scene, kind: str, rng: np.random.Generator,
     elif kind == "collision":
         _pulses(scene, rng, busy, kind, (0.01, 0.08), (5.0, 20.0))
     elif kind == "knock":
-        _pulses(scene, rng, busy, kind, (0.05, 0.2), (4.0, 15.0))
+        _pulses(scene, rng, busy, kind, KNOCK_S, (4.0, 15.0))
     elif kind == "brush":
         _brush(scene, rng, busy)
     else:  # pragma: no cover - scenarios checks the names first
@@ -206,6 +222,8 @@ def _pulses(scene: Scene, rng: np.random.Generator, busy: list[tuple[float, floa
             at = (0.0, 0.0, scene.payload_m)
         else:
             direction = _unit_sphere(rng)
+            if kind == "push" and direction[2] > math.sin(math.radians(PUSH_DOWN_MAX_DEG)):
+                direction[2] = -direction[2]  # NED: a downward push mirrored upward
             a = float(rng.uniform(-math.pi, math.pi))
             r = scene.arm_m * (1.0 if kind == "collision" else float(rng.uniform(0.3, 1.0)))
             at = (r * math.cos(a), r * math.sin(a), float(rng.uniform(-0.03, 0.03)))
