@@ -65,10 +65,16 @@ def hovering_px4(tmp_path_factory: pytest.TempPathFactory, name: str,
         yield p
 
 
-def pull_until(px4: Px4Sitl, acted: Callable[[], Any], after_s: float) -> None:
+def pull_until(px4: Px4Sitl, acted: Callable[[], Any], after_s: float,
+               ready: Callable[[], Any] | None = None) -> None:
     """Pull (:data:`PULL_KG` for :data:`PULL_S`), wait ``after_s`` of PX4's time, and again, up
-    to :data:`PULLS` times, until ``acted()`` is true."""
+    to :data:`PULLS` times, until ``acted()`` is true. ``ready`` (the service's wait for its
+    ready state) runs before each pull: a person pulls a drone the service has found hovering.
+    (A fresh-clone CI on a loaded machine pulled through a 30 s settle after PX4's loiter target
+    moved once, each pull starting the settle time again, and the test ran out of pulls.)"""
     for _ in range(PULLS):
+        if ready is not None:
+            ready()
         px4.pull(PULL_KG, hold_s=PULL_S)
         px4.sleep_sim(after_s)
         if acted():

@@ -75,7 +75,8 @@ def test_a_reposition_hold_is_accepted_and_the_pull_released(px4: Px4Sitl, tmp_p
     with CompanionRun(px4.companion_connection, tmp_path / "service",
                       airframe=sih_airframe(tmp_path, hold="reposition")) as run:
         run.wait_state("ready", timeout_s=READY_S)
-        pull_until(px4, lambda: run.events("released"), after_s=1.0)
+        pull_until(px4, lambda: run.events("released"), after_s=1.0,
+                   ready=lambda: run.wait_state("ready", timeout_s=READY_S))
         run.wait_event("released", 10.0)
         acks = {str(e["detail"]["what"]): e["detail"]["result"] for e in run.events("ack")}
         assert acks.get("hold (DO_REPOSITION)") == "accepted", acks
@@ -97,7 +98,8 @@ def test_the_gcs_landing_the_vehicle_during_the_hold_wins(px4: Px4Sitl, service:
     px4.sleep_sim(5.0)
     # the person pulls in a thread of their own, so the ground station lands at once on the
     # release, inside the 3 s hold (on the wall clock), however slow PX4's lockstep runs
-    person = threading.Thread(target=pull_until, args=(px4, lambda: service.events("released"), 1.0),
+    person = threading.Thread(target=pull_until, args=(px4, lambda: service.events("released"), 1.0,
+                                                       lambda: service.wait_state("ready", READY_S)),
                               daemon=True)
     person.start()
     service.wait_event("released", 120.0)

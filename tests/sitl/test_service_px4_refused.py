@@ -38,7 +38,8 @@ def test_a_px4_without_a_gripper_refuses_the_release_and_the_payload_is_reported
         def refused(e: Event) -> bool:
             return bool(e["detail"].get("what") == "release failed")
 
-        pull_until(px4, lambda: [e for e in service.events("error") if refused(e)], after_s=2.0)
+        pull_until(px4, lambda: [e for e in service.events("error") if refused(e)], after_s=2.0,
+                   ready=lambda: service.wait_state("ready", timeout_s=READY_S))
         err = service.wait_event("error", 10.0, refused)
         assert err["severity"] == "critical" and err["detail"]["result"] != "accepted", err
         service.wait(lambda: "release failed: payload held" in str(
