@@ -160,10 +160,10 @@ def test_wind_of_5_m_s_is_no_interaction_and_is_flown_through() -> None:
     assert np.max(np.abs(r.truth.pos_ned - r.truth.ref_ned)) < 1.0
 
 
-def test_a_knock_is_an_impact_and_a_push_never_presses_the_payload_down() -> None:
-    """Negatives are what a person never means as a handover: a knock strikes and is gone within
-    0.1 s, and a push points at most 20° below the horizontal (a downward press of a third of a
-    second is a hurried pull). Checked on the force actually applied, over many draws."""
+def test_a_knock_strikes_down_briefly_and_a_push_never_presses_the_payload_down() -> None:
+    """Negatives are what a person never means as a handover: a knock strikes down and is gone
+    within 0.2 s, and a push points at most 20° below the horizontal (a downward press of a
+    third of a second is a hurried pull). Checked on the force actually applied, over many draws."""
     knocks = pushes = 0
     for seed in range(30):
         r = simulate(BASE, "push+knock", seed, duration_s=12.0, ambient_air=False)
@@ -172,7 +172,7 @@ def test_a_knock_is_an_impact_and_a_push_never_presses_the_payload_down() -> Non
             f = r.truth.force_ned[k]
             if e.kind == "knock":
                 knocks += 1
-                assert e.t_end - e.t_start <= 0.1 + 1e-9
+                assert e.t_end - e.t_start <= 0.2 + 1e-9
                 assert np.all(f[:, 2] >= -1e-9)  # NED: down
             elif e.kind == "push":
                 pushes += 1

@@ -15,9 +15,8 @@ reference into a :class:`Scene` on the simulation grid. The negatives the detect
   away or up. A hand pressing the payload *down* for a third of a second is the handover's
   own gesture, a hurried pull, and no detector can (or should) call it a negative;
 * ``collision`` — short and sharp, 0.01–0.08 s, 5–20 N, random direction, at a propeller tip;
-* ``knock`` — short downward knock on the payload, 4–15 N for :data:`KNOCK_S` (an impact: a
-  hand or an object strikes and bounces off within a tenth of a second): the hard negative
-  that dips the drone as a weak pull does;
+* ``knock`` — short downward knock on the payload, 4–15 N for :data:`KNOCK_S` (0.05–0.2 s):
+  the hard negative that looks like a pull;
 * ``brush`` — someone brushing past: 0.5–2 N sideways for 0.5–2 s plus a 0.02–0.08 N·m yaw
   torque;
 * ``move`` — slow commanded motion: the position reference moves at 0.1 m/s in a random
@@ -52,10 +51,11 @@ __all__ = [
 
 DISTURBANCES = ("wind", "push", "collision", "knock", "brush", "move")
 
-KNOCK_S = (0.02, 0.1)
-"""A knock's contact (s): an impact. Until 2026-12-22 knocks lasted up to 0.2 s at up to 15 N,
-1.9 N·s: a downward jab as long as half a hurried pull, and the networks trained on it learnt
-to refuse short pulls (the blind judge's 0.3 s tugs that drew the base down 20 cm)."""
+KNOCK_S = (0.05, 0.2)
+"""A knock's contact (s): a hand, a tool or a bag strikes the payload and is gone. Narrowed to
+0.02-0.1 s for a day (2026-12-22), networks trained on it fired on every knock of the ArduCopter
+SITL recordings (30-46 N on the 3 kg quad for 0.1-0.15 s, dips of 9-20 cm: bench/sitl_people.py);
+at 0.05-0.2 s the shipped SDP fires on none of them."""
 
 PUSH_DOWN_MAX_DEG = 20.0
 """How far below the horizontal a push may point. Until 2026-12-22 pushes came from anywhere on
