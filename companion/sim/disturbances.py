@@ -54,8 +54,9 @@ DISTURBANCES = ("wind", "push", "collision", "knock", "brush", "move")
 KNOCK_S = (0.05, 0.2)
 """A knock's contact (s): a hand, a tool or a bag strikes the payload and is gone. Narrowed to
 0.02-0.1 s for a day (2026-12-22), networks trained on it fired on every knock of the ArduCopter
-SITL recordings (30-46 N on the 3 kg quad for 0.1-0.15 s, dips of 9-20 cm: bench/sitl_people.py);
-at 0.05-0.2 s the shipped SDP fires on none of them."""
+SITL recordings (30-46 N on the 3 kg quad for 0.1-0.15 s, dips of 9-20 cm: bench/sitl_people.py).
+The shipped SDP, trained at 0.05-0.2 s, fires on none of them (a second training at that range
+fired on two: docs/results.md)."""
 
 PUSH_DOWN_MAX_DEG = 20.0
 """How far below the horizontal a push may point. Until 2026-12-22 pushes came from anywhere on
