@@ -66,7 +66,8 @@ from companion.train.data import Interaction  # noqa: E402
 from companion.train.fit import threshold_fired  # noqa: E402
 
 #: the observed force's rules scored beside the model (companion.observer): (N, s held)
-OBSERVER_RULES = {"force >= 1.5 N for 0.3 s": (1.5, 0.3), "force >= 1 N for 0.6 s": (1.0, 0.6)}
+OBSERVER_RULES = {"force >= 1.5 N for 0.3 s": (1.5, 0.3, 0.0), "force >= 1 N for 0.6 s": (1.0, 0.6, 0.0),
+                  "force >= 1.5 N for 0.3 s, 4× the calm": (1.5, 0.3, 4.0)}
 from companion.train.scoring import DEFAULT_GRACE_S, LENGTHS, Score, score_recording  # noqa: E402
 
 Accel = Callable[[float], float]  # seconds from the contact → m/s² (SIM_SHOVE_<axis>)
@@ -278,7 +279,7 @@ def calibrate(sitl: ArduCopterSitl, pulls: Sequence[tuple[str, float, dict[str, 
 
 
 class Recorder:
-    """``companion record`` on the companion's port, as a user runs it; stopped with SIGINT."""
+    """``companion record`` on the companion's port, as a user runs it; stopped with SIGTERM."""
 
     def __init__(self, connection: str, out: Path, airframe: Path, timeout_s: float = 20.0) -> None:
         self.out = out
@@ -300,8 +301,8 @@ class Recorder:
                 seen += self.proc.stderr.readline()
 
     def stop(self, timeout_s: float = 20.0) -> int:
-        """SIGINT, then the frames it says it wrote."""
-        self.proc.send_signal(signal.SIGINT)
+        """SIGTERM (as ``kill`` and systemd stop it), then the frames it says it wrote."""
+        self.proc.send_signal(signal.SIGTERM)
         try:
             out, err = self.proc.communicate(timeout=timeout_s)
         except subprocess.TimeoutExpired:
@@ -526,8 +527,8 @@ def detect(tlog: Path, truth: dict[str, Any], air: Profile, base: Profile, model
         fired["paper"] = paper_fired
     t_us = np.concatenate([k[0] for k in kept])
     force = ForceObserver.for_profile(base).run(np.concatenate([k[2] for k in kept]))
-    for label, (f_n, hold_s) in OBSERVER_RULES.items():
-        fired[label] = SustainedForce(f_n, hold_s).run(t_us, force)
+    for label, (f_n, hold_s, k) in OBSERVER_RULES.items():
+        fired[label] = SustainedForce(f_n, hold_s, k).run(t_us, force)
     phys = np.concatenate([k[1] for k in kept])
     tid = np.concatenate([k[2] for k in kept])
     if truth["start_ms"] is not None:

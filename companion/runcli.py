@@ -17,6 +17,7 @@ import argparse
 import asyncio
 import json
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -155,6 +156,13 @@ def _cmd_record(args: argparse.Namespace) -> int:
     return asyncio.run(_record(args))
 
 
+def _stop_signals() -> tuple[signal.Signals, ...]:
+    """What stops ``companion record`` cleanly: SIGTERM (``kill``, systemd), and SIGINT (Ctrl-C)
+    unless it was started ignoring SIGINT, as a shell starts a background job (``cmd &``)."""
+    keep_int = signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
+    return (signal.SIGTERM, signal.SIGINT) if keep_int else (signal.SIGTERM,)
+
+
 async def _record(args: argparse.Namespace) -> int:
     from companion.link import Link, LinkConfig
     from companion.tlog import TlogWriter
@@ -172,6 +180,12 @@ async def _record(args: argparse.Namespace) -> int:
     frames: list[bytes] = []
     written = 0
     t_end = None if args.duration is None else time.monotonic() + args.duration
+    loop = asyncio.get_running_loop()
+    task = asyncio.current_task()
+    assert task is not None
+    stops = _stop_signals()
+    for sig in stops:
+        loop.add_signal_handler(sig, task.cancel)
     with TlogWriter(out) as writer:
         try:
             async with Link(LinkConfig(args.connection, streams=streams)) as link:
@@ -188,6 +202,9 @@ async def _record(args: argparse.Namespace) -> int:
                     link.pending_messages()  # the link keeps its queue bounded anyway
         except (KeyboardInterrupt, asyncio.CancelledError):
             pass
+        finally:
+            for sig in stops:
+                loop.remove_signal_handler(sig)
         for f in frames:
             writer.write_raw(time.time_ns() // 1000, f)
         written += len(frames)

@@ -80,6 +80,37 @@ def test_record_a_live_link_then_replay_it(tmp_path: Path) -> None:
     assert [x["isp"] for x in lines if x["event"] == "detection"] == ["sdp"]
 
 
+def test_record_stops_cleanly_on_sigterm_and_on_ctrl_c_keeping_every_frame(tmp_path: Path) -> None:
+    """SIGTERM (kill, systemd) and Ctrl-C both end a recording with its summary and the frames
+    written; started as a shell starts a background job (SIGINT ignored), SIGTERM still does."""
+    for name, sig, ignore_int in (("term", signal.SIGTERM, True), ("int", signal.SIGINT, False)):
+        port = free_udp_port()
+        out = tmp_path / f"{name}.tlog"
+
+        def start(ignore: bool = ignore_int) -> None:
+            signal.signal(signal.SIGINT, signal.SIG_IGN if ignore else signal.SIG_DFL)
+
+        rec = companion("record", "--connection", f"udpin:127.0.0.1:{port}", "--out", str(out),
+                        "--airframe", AIR, preexec_fn=start)
+        serve = companion("sim", "serve", "--airframe", AIR, "--connection", f"udpout:127.0.0.1:{port}",
+                          "--scenario", "hover", "--seed", "1", "--duration", "4", "--takeoff", "0")
+        serve.communicate(timeout=60)
+        rec.send_signal(sig)
+        rec_out, rec_err = rec.communicate(timeout=20)
+        assert rec.returncode == 0, (name, rec_err)
+        assert "Traceback" not in rec_err
+        frames = json.loads(rec_out.splitlines()[-1])["frames"]
+        assert frames > 1000, name
+        # every frame the summary counts is in the file: 8 bytes of time, then the frame
+        data = out.read_bytes()
+        pos, n = 0, 0
+        while pos < len(data):
+            length = data[pos + 9] + (12 if data[pos + 8] == 0xFD else 8)
+            length += 13 if data[pos + 8] == 0xFD and data[pos + 10] & 1 else 0
+            pos, n = pos + 8 + length, n + 1
+        assert pos == len(data) and n == frames, name
+
+
 def test_mistakes_give_one_clear_line_and_a_nonzero_exit(tmp_path: Path) -> None:
     cases = [
         (["run", "--connection", "udpin:127.0.0.1:1", "--airframe", AIR], "--model"),
