@@ -174,7 +174,7 @@ class Detector:
         self._e_z = c.tid_inputs.index("e_z") if "e_z" in c.tid_inputs else -1
         if rule is not None:
             self.force = (ForceObserver(rule.loop, rule.mass_kg, c.rate_hz),
-                          SustainedForce(rule.force_n, rule.hold_s))
+                          SustainedForce(rule.force_n, rule.hold_s, rule.noise_k))
         #: the observer that makes the network's force_z input
         self._force_in: ForceObserver | None = None
         if c.observer is not None:

@@ -81,15 +81,19 @@ class Architecture:
 class ForceRule:
     """The decision's physical half (:mod:`companion.observer`): a pull is also called when the
     force observed through the base's altitude ``loop`` (a PD loop, a vehicle of ``mass_kg``) has
-    stayed at or above ``force_n`` newtons downward for ``hold_s``."""
+    stayed at or above ``force_n`` newtons downward for ``hold_s``; with ``noise_k`` > 0, above
+    the recent calm, and by ``noise_k`` times its spread at least
+    (:class:`~companion.observer.SustainedForce`)."""
 
     force_n: float
     hold_s: float
     loop: Loop
     mass_kg: float
+    noise_k: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
-        return {"force_n": self.force_n, "hold_s": self.hold_s, "mass_kg": self.mass_kg,
+        calm = {"noise_k": self.noise_k} if self.noise_k > 0.0 else {}
+        return {"force_n": self.force_n, "hold_s": self.hold_s, **calm, "mass_kg": self.mass_kg,
                 "loop": _loop_json(self.loop)}
 
 
@@ -479,11 +483,13 @@ def _parse_card(path: Path, raw: object) -> ModelCard:
         if "e_z" not in feats:
             raise r.fail("decision.force", "the observed force's rule reads e_z, which this model's "
                                            "features do not include")
-        fr = r.obj(dec["force"], "decision.force", {"force_n", "hold_s", "mass_kg", "loop"})
+        fr = r.obj(dec["force"], "decision.force", {"force_n", "hold_s", "mass_kg", "loop"}, {"noise_k"})
         loop = _parse_loop(r, fr["loop"], "decision.force.loop")
+        noise_k = r.num(fr["noise_k"], "decision.force.noise_k", 0.1, 100.0) if "noise_k" in fr else 0.0
         force_rule = ForceRule(force_n=r.num(fr["force_n"], "decision.force.force_n", 0.01, 1000.0),
                                hold_s=r.num(fr["hold_s"], "decision.force.hold_s", 0.01, 10.0), loop=loop,
-                               mass_kg=r.num(fr["mass_kg"], "decision.force.mass_kg", 0.01, 1000.0))
+                               mass_kg=r.num(fr["mass_kg"], "decision.force.mass_kg", 0.01, 1000.0),
+                               noise_k=noise_k)
     w = r.obj(top["weights"], "weights", {"file", "sha256"})
     if w["file"] != WEIGHTS_FILE:
         raise r.fail("weights.file", f"{w['file']!r}; expected {WEIGHTS_FILE!r}")

@@ -17,6 +17,7 @@ downward for at least ``hold_s``".
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -113,24 +114,61 @@ class ForceObserver:
         return np.asarray(y)
 
 
+#: the calm the :class:`SustainedForce` rule measures a pull against, when ``noise_k`` > 0: the
+#: force's median and spread over the CALM_WINDOW_S before the last CALM_GUARD_S (so a pull has
+#: been held, and called, before it enters its own calm), sampled every CALM_STEP_S
+CALM_WINDOW_S = 5.0
+CALM_GUARD_S = 1.0
+CALM_STEP_S = 0.02
+#: the calm's statistics are recomputed this often, and used once they span this much
+CALM_UPDATE_S = 0.1
+CALM_MIN_S = 2.0
+
+
 @dataclass
 class SustainedForce:
     """Fires when the observed force has stayed at or above ``force_n`` for ``hold_s`` (once per
-    run above); streaming over arrays of (time µs, force N)."""
+    run above); streaming over arrays of (time µs, force N).
+
+    With ``noise_k`` > 0 the rule is measured against the recent calm instead of zero: the force
+    must stand ``max(force_n, noise_k · spread)`` above the calm's median, its spread being half
+    the 16th–84th percentile range (σ for Gaussian noise) over :data:`CALM_WINDOW_S` ending
+    :data:`CALM_GUARD_S` ago. In still air that is the plain rule less any steady offset (a
+    payload heavier than the profile's mass); in gusty wind the bar rises with the force the
+    wind itself makes, a constant false-alarm rate rather than a constant force. A knock inside
+    the calm moves percentiles little. Until the calm spans :data:`CALM_MIN_S` (the first
+    seconds of a segment) the rule does not fire: it cannot yet tell a pull from the air, and
+    the network decides alone. A NaN ends a run and is left out of the calm.
+    """
 
     force_n: float
     hold_s: float
+    noise_k: float = 0.0
     _since_us: float | None = field(default=None, init=False)
     _fired: bool = field(default=False, init=False)
+    _calm: deque[tuple[float, float]] = field(default_factory=deque, init=False)
+    _next_sample_us: float = field(default=-math.inf, init=False)
+    _next_update_us: float = field(default=-math.inf, init=False)
+    _level: float = field(default=0.0, init=False)
+    _bar: float = field(default=0.0, init=False)
+
+    def __post_init__(self) -> None:
+        self.reset()
 
     def reset(self) -> None:
         self._since_us, self._fired = None, False
+        self._calm.clear()
+        self._next_sample_us = self._next_update_us = -math.inf
+        self._level, self._bar = 0.0, math.inf if self.noise_k > 0.0 else self.force_n
 
     def run(self, time_us: Array, force: Array) -> list[float]:
         out: list[float] = []
         need = self.hold_s * 1e6
+        adaptive = self.noise_k > 0.0
         for t, f in zip(np.asarray(time_us).tolist(), np.asarray(force).tolist(), strict=True):
-            if f >= self.force_n:  # NaN compares false: a gap ends a run
+            if adaptive:
+                self._track(t, f)
+            if f - self._level >= self._bar:  # NaN compares false: a gap ends a run
                 if self._since_us is None:
                     self._since_us = t
                 if not self._fired and t - self._since_us >= need:
@@ -139,3 +177,23 @@ class SustainedForce:
             else:
                 self._since_us, self._fired = None, False
         return out
+
+    def _track(self, t: float, f: float) -> None:
+        """Keep the calm's samples and, every :data:`CALM_UPDATE_S`, its level and the bar."""
+        calm = self._calm
+        if t >= self._next_sample_us and math.isfinite(f):
+            calm.append((t, f))
+            self._next_sample_us = t + CALM_STEP_S * 1e6
+        if t < self._next_update_us:
+            return
+        self._next_update_us = t + CALM_UPDATE_S * 1e6
+        while calm and calm[0][0] < t - (CALM_WINDOW_S + CALM_GUARD_S) * 1e6:
+            calm.popleft()
+        end = t - CALM_GUARD_S * 1e6
+        window = [v for s, v in calm if s <= end]
+        if not window or end - calm[0][0] < CALM_MIN_S * 1e6:
+            self._level, self._bar = 0.0, math.inf
+            return
+        lo, mid, hi = np.percentile(window, (16.0, 50.0, 84.0))
+        self._level = float(mid)
+        self._bar = max(self.force_n, self.noise_k * 0.5 * float(hi - lo))

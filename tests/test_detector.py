@@ -136,14 +136,16 @@ def test_overrides_of_the_decision_rule_take_effect(tmp_path: Path) -> None:
     assert d.decision.threshold == 0.9 and d.decision.persistence == 20
 
 
-def _force_model(tmp_path: Path, force_n: float = 1.0, hold_s: float = 0.3):  # type: ignore[no-untyped-def]
+def _force_model(tmp_path: Path, force_n: float = 1.0, hold_s: float = 0.3,  # type: ignore[no-untyped-def]
+                 noise_k: float = 0.0):
     from dataclasses import replace
 
     from companion.model import ForceRule, load_model
 
     net = _net(3, Architecture((4,), 2, 0.0))
     m = _model(tmp_path, net, ("e_z", "acc_norm", "tilt"))
-    rule = ForceRule(force_n=force_n, hold_s=hold_s, loop=BASE.loops.altitude, mass_kg=BASE.mass_kg)
+    rule = ForceRule(force_n=force_n, hold_s=hold_s, loop=BASE.loops.altitude, mass_kg=BASE.mass_kg,
+                     noise_k=noise_k)
     # the network never calls anything: P > 0.999999 is out of its reach here
     save_model(m.path, replace(m.card, force_rule=rule, threshold=1 - 1e-6), m.weights)
     return load_model(m.path)
@@ -173,6 +175,21 @@ def test_the_force_rule_calls_a_sustained_pull_once_and_never_a_knock(tmp_path: 
     assert [d for b in _e_z_run(knock) for d in det.push(b)] == []
 
 
+def test_the_force_rule_against_the_calm_ignores_a_steady_sag_and_calls_the_pull(tmp_path: Path) -> None:
+    model = _force_model(tmp_path, force_n=1.5, noise_k=4.0)
+    assert model.card.force_rule is not None and model.card.force_rule.noise_k == 4.0  # read back
+    t = np.arange(14000) / 1000.0
+    # hovering 15 cm low all along (1.6 N: a payload heavier than the profile), then a 2 N pull
+    # held 1.2 s after 9 s: the plain rule would call the sag; this one calls the pull alone
+    e_z = 0.15 + 0.19 * np.clip((t - 9.0) / 0.3, 0, 1) * np.clip((10.5 - t) / 0.3, 0, 1)
+    det = Detector(model)
+    calls = [d for b in _e_z_run(e_z) for d in det.push(b)]
+    assert [d.by for d in calls] == ["force"]
+    assert 9.3e6 <= calls[0].time_us - 1e6 <= 9.9e6
+    plain = Detector(_force_model(tmp_path / "plain", force_n=1.5))
+    assert next(d for b in _e_z_run(e_z) for d in plain.push(b)).time_us - 1e6 < 1e6  # the sag, at once
+
+
 def test_one_pull_is_called_once_by_either_half() -> None:
     from companion.detector import Detection, merge_calls
 
@@ -198,6 +215,11 @@ def test_a_malformed_force_rule_is_refused_by_name(tmp_path: Path) -> None:
     with pytest.raises(ModelError, match=r"decision\.force\.hold_s"):
         load_model(model.path)
     card["decision"]["force"]["hold_s"] = 0.3
+    card["decision"]["force"]["noise_k"] = "4"
+    card_file.write_text(json.dumps(card))
+    with pytest.raises(ModelError, match=r"decision\.force\.noise_k"):
+        load_model(model.path)
+    del card["decision"]["force"]["noise_k"]
     del card["decision"]["force"]["loop"]["K_c"]
     card_file.write_text(json.dumps(card))
     with pytest.raises(ModelError, match="K_c"):

@@ -59,3 +59,25 @@ def test_gaps_restart_the_observer_and_end_a_sustained_run() -> None:
     t = np.arange(2000) * 1000.0
     fired = rule.run(t, f)
     assert fired == [500_000.0, 1_510_000.0]  # the gap ends the first run; the second holds again
+
+
+def test_against_the_calm_a_steady_offset_is_no_pull_gusts_raise_the_bar_and_a_pull_still_fires() -> None:
+    rng = np.random.default_rng(3)
+    t_s = np.arange(0.0, 14.0, 0.001)
+    t = t_s * 1e6
+    held = (t_s > 10.0) & (t_s < 11.0)  # a pull held for a second, after 10 s
+    # a steady 2 N (a payload heavier than the profile says): the plain rule fires at once and
+    # never sees a 2.5 N pull; against the calm the offset is the level and the pull is found
+    steady = 2.0 + 2.5 * held
+    assert SustainedForce(1.5, 0.3).run(t, steady) == [300_000.0]
+    fired = SustainedForce(1.5, 0.3, noise_k=4.0).run(t, steady)
+    assert len(fired) == 1 and 10.3e6 <= fired[0] <= 10.4e6
+    # gusts of σ = 1 N changing every 0.5 s: the plain 1.5 N rule fires on them, the bar 4 σ above
+    # the calm does not; an 8 N pull stands above it and is found
+    gust = np.repeat(rng.normal(0.0, 1.0, len(t_s) // 500 + 1), 500)[: len(t_s)]
+    assert len(SustainedForce(1.5, 0.3).run(t, gust)) >= 2
+    assert SustainedForce(1.5, 0.3, noise_k=4.0).run(t, gust) == []
+    fired = SustainedForce(1.5, 0.3, noise_k=4.0).run(t, gust + 8.0 * held)
+    assert len(fired) == 1 and 10.3e6 <= fired[0] <= 10.6e6
+    # before the calm spans CALM_MIN_S the rule against it stays silent (the network decides)
+    assert SustainedForce(1.5, 0.3, noise_k=4.0).run(t[:2500], np.full(2500, 3.0)) == []

@@ -245,3 +245,41 @@ def test_a_wide_gain_spreads_the_crops_log_uniformly_and_the_default_keeps_ten_p
     assert wide.min() >= 0.9 / 3 - 1e-3 and wide.max() <= 1.1 * 3 + 1e-3
     # log-uniform: as many crops made gentler as made stronger
     assert abs(np.mean(np.log(wide))) < 0.15
+
+
+def test_validation_chooses_the_force_rule_against_the_calm_when_the_air_is_gusty() -> None:
+    """Pulls in still air and gusts without pulls, a network that never fires: the plain force
+    rules that find the pulls fire on the gusts, the rule against the calm does not; the decision
+    chosen on validation is the one a user would want, and says so."""
+    torch = pytest.importorskip("torch")
+    from types import SimpleNamespace
+
+    from companion.model import Architecture
+    from companion.observer import ForceObserver
+    from companion.train.cli import _decision_text, _tune_threshold
+    from companion.train.net import Net
+
+    net = Net(3, Architecture((4,), 2, 0.0))
+    with torch.no_grad():
+        net.out.bias.fill_(-30.0)  # P ≈ 0 whatever comes in
+    feats = ("e_z", "acc_norm", "tilt")
+    result = SimpleNamespace(weights=net.export(), mean=np.zeros(3), std=np.ones(3))
+    cfg = SimpleNamespace(features=feats, rate_hz=100.0, isp="sdp", grace_s=0.5)
+    stiff = ForceObserver.for_profile(BASE).static_n_per_m  # N per m of e_z, held
+    n, col = 1400, ALL_FEATURES.index("e_z")
+    t_s = np.arange(n) / 100.0
+    rng = np.random.default_rng(5)
+    val = []
+    for k in range(6):
+        x = np.zeros((n, len(ALL_FEATURES)), np.float32)
+        x[:, col] = 3.5 / stiff * ((t_s > 9.0) & (t_s < 9.8))  # 3.5 N held 0.8 s, in still air
+        val.append(_rec(f"pull{k}", "sdp", (Interaction("sdp", 9e6, 9.8e6, ((9e6, 9.8e6),)),), n, x=x))
+        x = np.zeros((n, len(ALL_FEATURES)), np.float32)
+        x[:, col] = np.repeat(rng.normal(0.0, 1.5, n // 100), 100) / stiff  # gusts: σ 1.5 N, 1 s each
+        val.append(_rec(f"gust{k}", "wind", (), n, x=x))
+    thr, pers, rule, table = _tune_threshold(cfg, result, val, BASE)
+    assert rule is not None and rule[2] > 0.0, rule  # against the calm
+    text = _decision_text(thr, pers, rule, table)
+    assert "6/6 found, 0 false" in text and "the calm" in text
+    plain = [r for r in table if r.get("force_n") is not None and "noise_k" not in r and r["detected"] == 6]
+    assert plain and all(r["false"] > 0 for r in plain)  # each plain rule that finds them all pays

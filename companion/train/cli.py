@@ -317,19 +317,24 @@ def _train_and_save(args: argparse.Namespace, cfg: Any, base: Any, frames: list[
 #: the persistence times (s) the decision is chosen among on validation, beside the threshold:
 #: a knock is short, a pull is not
 PERSISTENCES_S = (0.05, 0.1, 0.2)
-#: the observed force's rules (N, s held) the decision may add to the network's, on validation;
-#: None: the network alone
-FORCE_RULES: tuple[tuple[float, float] | None, ...] = (
-    None, *((f, h) for h in (0.3, 0.6, 1.0) for f in (0.75, 1.0, 1.5, 2.0, 3.0)))
+#: the multiple of the calm's spread a force rule may also ask for
+#: (:class:`~companion.observer.SustainedForce`)
+CALM_K = 4.0
+#: the observed force's rules (N, s held, the calm's multiple: 0 for none) the decision may add
+#: to the network's, on validation; None: the network alone
+FORCE_RULES: tuple[tuple[float, float, float] | None, ...] = (
+    None, *((f, h, k) for k in (0.0, CALM_K) for h in (0.2, 0.3, 0.4, 0.6, 1.0)
+            for f in (0.75, 1.0, 1.5, 2.0, 3.0)))
 
 
 def _tune_threshold(cfg: Any, result: Any, val: list[Any], base: Any = None
-                    ) -> tuple[float, float, tuple[float, float] | None, list[dict[str, Any]]]:
+                    ) -> tuple[float, float, tuple[float, float, float] | None, list[dict[str, Any]]]:
     """The decision rule from the validation split (families used in training only): the best
     ``detected − FALSE_COST × false`` over :data:`THRESHOLDS` × :data:`PERSISTENCES_S` and, for
     a pull detector given the ``base`` profile, each of :data:`FORCE_RULES` OR'd with the
     network (one call per pull, :func:`~companion.detector.merge_calls`). Ties keep the lower
-    threshold, the shorter persistence, the network alone, then the higher force."""
+    threshold, the shorter persistence, the network alone, then the first of :data:`FORCE_RULES`
+    (the plain rule before the calm's, the shorter hold, the lower force)."""
 
     from companion.decision import Decision
     from companion.detector import Detection, merge_calls
@@ -345,16 +350,16 @@ def _tune_threshold(cfg: Any, result: Any, val: list[Any], base: Any = None
         probs.append(lstm.run((rec.features(cfg.features) - result.mean) / result.std))
     rules = [r for r in FORCE_RULES if r is None or (base is not None and "e_z" in cfg.features
                                                        and cfg.isp in ("sdp", "cddp"))]
-    force_at: dict[tuple[float, float], list[list[float]]] = {}
+    force_at: dict[tuple[float, float, float], list[list[float]]] = {}
     if len(rules) > 1:
         loop, mass = base.loops.altitude, base.mass_kg
         forces = [ForceObserver(loop, mass, cfg.rate_hz).run(rec.features(("e_z",))[:, 0]) for rec in val]
         for r in rules:
             if r is not None:
-                force_at[r] = [SustainedForce(r[0], r[1]).run(rec.time_us, f)
+                force_at[r] = [SustainedForce(*r).run(rec.time_us, f)
                                for rec, f in zip(val, forces, strict=True)]
     table: list[dict[str, Any]] = []
-    best: tuple[float, float, tuple[float, float] | None] = (THRESHOLDS[0], PERSISTENCES_S[0], None)
+    best: tuple[float, float, tuple[float, float, float] | None] = (THRESHOLDS[0], PERSISTENCES_S[0], None)
     best_key = -float("inf")
     for pers_s in PERSISTENCES_S:
         persistence = max(1, round(pers_s * cfg.rate_hz))
@@ -373,7 +378,9 @@ def _tune_threshold(cfg: Any, result: Any, val: list[Any], base: Any = None
                 row = {"threshold": thr, "persistence_s": pers_s, "detected": s.detected,
                        "interactions": s.interactions, "false": s.false_detections}
                 if r is not None:
-                    row["force_n"], row["hold_s"] = r
+                    row["force_n"], row["hold_s"] = r[0], r[1]
+                    if r[2] > 0.0:
+                        row["noise_k"] = r[2]
                 table.append(row)
                 key = s.detected - FALSE_COST * s.false_detections
                 if key > best_key:
@@ -415,19 +422,22 @@ def _retune(args: argparse.Namespace, cfg: Any, base: Any, val: list[Any]) -> in
     return 0
 
 
-def _force_rule(rule: tuple[float, float] | None, base: Any) -> Any:
+def _force_rule(rule: tuple[float, float, float] | None, base: Any) -> Any:
     from companion.model import ForceRule
 
     if rule is None:
         return None
-    return ForceRule(force_n=rule[0], hold_s=rule[1], loop=base.loops.altitude, mass_kg=base.mass_kg)
+    return ForceRule(force_n=rule[0], hold_s=rule[1], loop=base.loops.altitude, mass_kg=base.mass_kg,
+                     noise_k=rule[2])
 
 
-def _decision_text(threshold: float, persistence_s: float, rule: tuple[float, float] | None,
+def _decision_text(threshold: float, persistence_s: float, rule: tuple[float, float, float] | None,
                    table: list[dict[str, Any]]) -> str:
+    key = (rule[0], rule[1], rule[2]) if rule else (None, None, 0.0)
     row = next(r for r in table if r["threshold"] == threshold and r["persistence_s"] == persistence_s
-               and (r.get("force_n"), r.get("hold_s")) == ((rule[0], rule[1]) if rule else (None, None)))
-    force = f" or a force of {rule[0]:g} N held {rule[1]:g} s" if rule else ""
+               and (r.get("force_n"), r.get("hold_s"), r.get("noise_k", 0.0)) == key)
+    calm = f" ({rule[2]:g} × the calm's spread above its level at least)" if rule and rule[2] > 0.0 else ""
+    force = f" or a force of {rule[0]:g} N held {rule[1]:g} s{calm}" if rule else ""
     return (f"P > {threshold:g} for {persistence_s:g} s{force}: {row['detected']}/{row['interactions']} "
             f"found, {row['false']} false ({len(table)} rules tried)")
 

@@ -181,6 +181,16 @@ ROC_YAW_RAD: tuple[float, ...] = (0.05, 0.1, 0.15, 0.2, 0.3)
 #: every one of ROC_HOLD_S
 ROC_FORCE_N: tuple[float, ...] = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0)
 ROC_HOLD_S: tuple[float, ...] = (0.3, 0.6)
+#: ... and against the recent calm (``noise_k`` of :class:`~companion.observer.SustainedForce`),
+#: each held for every one of ROC_HOLD_S
+ROC_CALM_K = 4.0
+
+
+def _observer_rocs() -> dict[str, tuple[float, float]]:
+    """The ROC rows of the observed force: label → (hold s, the calm's multiple)."""
+    rows = {f"observer {h:g} s": (h, 0.0) for h in ROC_HOLD_S}
+    rows.update({f"observer {h:g} s, {ROC_CALM_K:g}× the calm": (h, ROC_CALM_K) for h in ROC_HOLD_S})
+    return rows
 
 JobResult = tuple[str, tuple[Interaction, ...], list[float], list[float], list[float] | None,
                   dict[str, list[list[float]]]]
@@ -246,8 +256,8 @@ def run_job(job: EvalJob) -> JobResult:
     if forces:
         t_f = np.concatenate([t for t, _ in forces])
         f_n = np.concatenate([f for _, f in forces])
-        for hold in ROC_HOLD_S:
-            roc[f"observer {hold:g} s"] = [SustainedForce(fn, hold).run(t_f, f_n) for fn in ROC_FORCE_N]
+        for label, (hold, k) in _observer_rocs().items():
+            roc[label] = [SustainedForce(fn, hold, k).run(t_f, f_n) for fn in ROC_FORCE_N]
     d = r.describe()
     inter = tuple(Interaction(e["kind"], e["start_ms"] * 1000.0, e["end_ms"] * 1000.0,
                               tuple((a * 1000.0, c * 1000.0) for a, c in e["pulls_ms"]))
@@ -313,7 +323,7 @@ def evaluate_suite(model_path: str, suite: str, *, base: Profile, test: Profile,
     points: dict[str, tuple[float, ...]] = {"model": ROC_P,
                                             "threshold": ROC_YAW_RAD if isp == "syt" else ROC_E_Z_M}
     if isp != "syt":
-        points.update({f"observer {hold:g} s": ROC_FORCE_N for hold in ROC_HOLD_S})
+        points.update({label: ROC_FORCE_N for label in _observer_rocs()})
     for res in results.values():
         res.roc = {k: [(v, Score()) for v in vs] for k, vs in points.items()}
     for j, (name, inter, fired, bfired, pfired, roc) in zip(jobs, outs, strict=True):
