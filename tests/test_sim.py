@@ -160,6 +160,18 @@ def test_wind_of_5_m_s_is_no_interaction_and_is_flown_through() -> None:
     assert np.max(np.abs(r.truth.pos_ned - r.truth.ref_ned)) < 1.0
 
 
+def test_drawn_winds_reach_a_fresh_breeze_and_8_m_s_is_flown_through() -> None:
+    """The negatives' wind goes beyond the suites' 5 m/s (the decision is chosen on them, and a
+    threshold chosen where 5 m/s is the strongest wind seen sits on its edge), and the drone
+    stays up in it."""
+    means = [simulate(BASE, "wind", seed, duration_s=12.0).events[0].params["mean_m_s"] for seed in range(30)]
+    assert all(0.5 <= m <= 8.0 for m in means)
+    assert max(means) > 6.5 and min(means) < 2.0
+    for airframe in (BASE, HEXA):
+        r = simulate(airframe, "wind", 6, duration_s=12.0, wind_m_s=8.0)
+        assert np.all(np.isfinite(r.truth.pos_ned)) and np.max(np.degrees(r.truth.tilt)) < 25.0
+
+
 def test_a_knock_strikes_down_briefly_and_a_push_never_presses_the_payload_down() -> None:
     """Negatives are what a person never means as a handover: a knock strikes down and is gone
     within 0.2 s, and a push points at most 20° below the horizontal (a downward press of a

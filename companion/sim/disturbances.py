@@ -255,11 +255,16 @@ def _brush(scene: Scene, rng: np.random.Generator, busy: list[tuple[float, float
             "peak_n": peak, "yaw_torque_nm": torque, "azimuth_rad": az}))
 
 
+#: the mean wind drawn when a scenario does not set one (m/s): from a breath to a fresh breeze, as
+#: far as a small multirotor is flown near people; the gusts grow with it (σ = 0.1 + 0.15 U)
+WIND_MEAN_M_S = (0.5, 8.0)
+
+
 def _wind(scene: Scene, rng: np.random.Generator, mean_m_s: float | None) -> None:
     """Mean wind plus Dryden-like gusts, ramped in from still air over the first 2 s of the
     warm-up (the scenario should give the position hold a few seconds to trim it out)."""
     fs, n = scene.rate_hz, scene.t.shape[0]
-    mean = float(rng.uniform(0.5, 5.0)) if mean_m_s is None else float(mean_m_s)
+    mean = float(rng.uniform(*WIND_MEAN_M_S)) if mean_m_s is None else float(mean_m_s)
     az = float(rng.uniform(-math.pi, math.pi))
     sigma = 0.1 + 0.15 * mean
     length_m = float(rng.uniform(5.0, 15.0))
