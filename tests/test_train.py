@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -147,6 +148,29 @@ def test_train_then_evaluate_end_to_end(tmp_path: Path, capsys: pytest.CaptureFi
     got = json.loads(res.read_text())["base"]["with TID"]
     assert got["scenarios"] == 5 and got["model"]["interactions"] == 1 and got["model"]["negatives"] == 4
     assert load_model(out).card.evaluation["suites"]["base"]["with TID"]["scenarios"] == 5
+
+    # the decision chosen again on a validation split (here of two families), weights untouched
+    again = tmp_path / "again"
+    shutil.copytree(out, again)
+    code = main(["train", "--isp", "sdp", "--out", str(again), "--retune", str(again), "--seeds", "2",
+                 "--duration", "9", "--families", "classic,trapezoid", "--quiet", "--jobs", "1", "--no-cache",
+                 "--airframe", str(ROOT / "airframes" / "qdrone-base.yaml")])
+    assert code == 0
+    before, after = load_model(out), load_model(again)
+    w0, w1 = before.weights, after.weights
+    assert all(np.array_equal(a.weight_hh, b.weight_hh) for a, b in zip(w0.layers, w1.layers, strict=True))
+    assert np.array_equal(w0.out_weight, w1.out_weight) and np.array_equal(w0.dense_weight, w1.dense_weight)
+    retuned = after.card.training["retuned"]
+    assert retuned["validation_families"] == ["classic", "trapezoid"]
+    assert retuned["before"] == {"threshold": c.threshold, "persistence_s": c.persistence_s,
+                                 "force": c.force_rule.to_json() if c.force_rule else None}
+    assert retuned["decision"].startswith(f"P > {after.card.threshold:g} for {after.card.persistence_s:g} s")
+    assert after.card.training["command"] == c.training["command"]  # how the weights were made stays
+    assert main(["train", "--isp", "syt", "--out", str(again), "--retune", str(again), "--seeds", "2",
+                 "--duration", "12", "--jobs", "1", "--no-cache",
+                 "--airframe", str(ROOT / "airframes" / "qdrone-base.yaml")]) == 2
+    err = capsys.readouterr().err
+    assert "detects sdp, not syt" in err and "simulat" not in err  # refused before simulating
 
 
 def test_evaluate_refuses_a_suite_for_another_isp_and_a_bad_model(tmp_path: Path,

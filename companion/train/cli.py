@@ -201,6 +201,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if not (math.isfinite(cfg.gain) and cfg.gain >= 1.0):
             print(f"error: --gain {args.gain!r}: expected 1 or more", file=sys.stderr)
             return 2
+        if args.retune:  # refused before anything is simulated; validated at the model's own rate
+            from companion.model import load_model
+
+            card = load_model(args.retune).card
+            if card.isp != cfg.isp:
+                print(f"error: {args.retune} detects {card.isp}, not {cfg.isp}", file=sys.stderr)
+                return 2
+            cfg = replace(cfg, features=card.features, rate_hz=card.rate_hz)
         decimation = round(1000.0 / cfg.rate_hz)
         families = _families(args.families, args.exclude_family)
         pos, neg = recipes.scenarios(args.isp)
@@ -400,10 +408,6 @@ def _retune(args: argparse.Namespace, cfg: Any, base: Any, val: list[Any]) -> in
     model = load_model(args.retune)
     model.check_tid(base)
     card = model.card
-    if card.isp != cfg.isp:
-        print(f"error: {args.retune} detects {card.isp}, not {cfg.isp}", file=sys.stderr)
-        return 2
-    cfg = replace(cfg, features=card.features, rate_hz=card.rate_hz)
     result = SimpleNamespace(weights=model.weights, mean=np.asarray(card.mean), std=np.asarray(card.std))
     threshold, persistence_s, rule, table = _tune_threshold(cfg, result, val, base)
     text = _decision_text(threshold, persistence_s, rule, table)
@@ -412,7 +416,8 @@ def _retune(args: argparse.Namespace, cfg: Any, base: Any, val: list[Any]) -> in
         "command": "companion " + " ".join(shlex.quote(w) for w in getattr(args, "argv", sys.argv[1:])),
         "code_revision": _revision(),
         "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "validation_recordings": len(val), "decision": text,
+        "validation_recordings": len(val),
+        "validation_families": list(_families(args.families, args.exclude_family)), "decision": text,
         "before": {"threshold": card.threshold, "persistence_s": card.persistence_s,
                    "force": card.force_rule.to_json() if card.force_rule else None}})
     evaluation = dict(card.evaluation, threshold_on_validation=table)
