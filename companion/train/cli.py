@@ -201,10 +201,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if not (math.isfinite(cfg.gain) and cfg.gain >= 1.0):
             print(f"error: --gain {args.gain!r}: expected 1 or more", file=sys.stderr)
             return 2
+        retuned = None
         if args.retune:  # refused before anything is simulated; validated at the model's own rate
             from companion.model import load_model
 
-            card = load_model(args.retune).card
+            retuned = load_model(args.retune)
+            retuned.check_tid(base)
+            card = retuned.card
             if card.isp != cfg.isp:
                 print(f"error: {args.retune} detects {card.isp}, not {cfg.isp}", file=sys.stderr)
                 return 2
@@ -249,8 +252,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                     return code
             return 0
         train = [*train, *real]
-        if args.retune:
-            return _retune(args, cfg, base, val)
+        if retuned is not None:
+            return _retune(args, cfg, base, val, retuned)
         if args.search:
             return _search(args, cfg, train, val, test)
         return _train_and_save(args, cfg, base, frames, pos, neg, train, val, test, real, t0)
@@ -396,17 +399,15 @@ def _tune_threshold(cfg: Any, result: Any, val: list[Any], base: Any = None
     return best[0], best[1], best[2], table
 
 
-def _retune(args: argparse.Namespace, cfg: Any, base: Any, val: list[Any]) -> int:
+def _retune(args: argparse.Namespace, cfg: Any, base: Any, val: list[Any], model: Any) -> int:
     """Choose an existing model's decision again on this validation split (its card's families and
     seeds should be these: the card records both)."""
     from types import SimpleNamespace
 
     import numpy as np
 
-    from companion.model import load_model, save_model
+    from companion.model import save_model
 
-    model = load_model(args.retune)
-    model.check_tid(base)
     card = model.card
     result = SimpleNamespace(weights=model.weights, mean=np.asarray(card.mean), std=np.asarray(card.std))
     threshold, persistence_s, rule, table = _tune_threshold(cfg, result, val, base)
