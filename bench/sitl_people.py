@@ -64,11 +64,11 @@ from companion.sim.ardupilot import ArduCopterSitl, SitlError  # noqa: E402
 from companion.tlog import read_tlog  # noqa: E402
 from companion.train.data import Interaction  # noqa: E402
 from companion.train.fit import threshold_fired  # noqa: E402
+from companion.train.scoring import DEFAULT_GRACE_S, LENGTHS, Score, score_recording  # noqa: E402
 
-#: the observed force's rules scored beside the model (companion.observer): (N, s held)
+#: the observed force's rules scored beside the model (companion.observer): (N, s held, the calm's multiple)
 OBSERVER_RULES = {"force >= 1.5 N for 0.3 s": (1.5, 0.3, 0.0), "force >= 1 N for 0.6 s": (1.0, 0.6, 0.0),
                   "force >= 1.5 N for 0.3 s, 4× the calm": (1.5, 0.3, 4.0)}
-from companion.train.scoring import DEFAULT_GRACE_S, LENGTHS, Score, score_recording  # noqa: E402
 
 Accel = Callable[[float], float]  # seconds from the contact → m/s² (SIM_SHOVE_<axis>)
 
